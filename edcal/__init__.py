@@ -1,0 +1,1 @@
+"""Command line and orchestration: wires the controller, the emulator and the tools together."""

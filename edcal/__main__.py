@@ -1,0 +1,5 @@
+import sys
+
+from edcal.cli import main
+
+sys.exit(main())
