@@ -1,0 +1,24 @@
+"""CANopen (CiA 301) and servo drive profile (CiA 402) for the Dual-V drives.
+
+- :mod:`.cob` COB-IDs, :mod:`.nmt` NMT, :mod:`.sdo` SDO frames, :mod:`.abort` abort codes,
+  :mod:`.emcy` EMCY codes, :mod:`.statemachine` the CiA 402 state machine,
+- :mod:`.od` the object dictionary loaded from ``drivers/data/edcal_drive.eds``,
+- :mod:`.errors` the exceptions of the master, :mod:`.master` the master itself.
+"""
+
+from drivers.cia402.errors import (
+    BusError,
+    ConfigurationMismatch,
+    DriveError,
+    DriveFault,
+    FeedbackTimeout,
+    HeartbeatLost,
+    NmtStateChanged,
+    SdoAbort,
+    SdoTimeout,
+)
+
+__all__ = [
+    "BusError", "ConfigurationMismatch", "DriveError", "DriveFault", "FeedbackTimeout",
+    "HeartbeatLost", "NmtStateChanged", "SdoAbort", "SdoTimeout",
+]

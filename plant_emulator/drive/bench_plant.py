@@ -1,0 +1,67 @@
+"""A bench plant: four independent joint inertias behind the plant interface.
+
+The emulator drives any object with ``sync(target_torque_unm, enabled) -> feedback``
+and ``time_s`` (see :mod:`plant_emulator.emulator`). The robot plant
+(:mod:`plant_emulator.plant`) couples the joints through the Dual-V's rigid-body model;
+this one does not: each joint is a rotor inertia with viscous friction, a peak-torque
+clamp and an encoder. It is what the bus tests and bus benchmarks run against, so
+their results do not depend on the robot model, and its motion is easy to predict.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.units import TWO_PI, rad_to_counts
+
+
+@dataclass
+class BenchFeedback:
+    position_counts: np.ndarray  # int64 (n,)
+    velocity_counts_per_s: np.ndarray  # int64 (n,)
+    torque_actual_nm: np.ndarray  # float64 (n,)
+    torque_limited: np.ndarray  # bool (n,)
+
+
+class BenchPlant:
+    """``n`` decoupled joints: J q'' = tau - b q', integrated exactly between SYNCs."""
+
+    def __init__(self, cycle_period_s: float = 1e-4, *, n: int = 4, inertia_kg_m2: float = 0.09833,
+                 viscous_nm_s_per_rad: float = 0.02, peak_torque_nm: float = 127.0,
+                 counts_per_rev: int = 1_280_000, initial_q_rad: np.ndarray | None = None):
+        if cycle_period_s <= 0:
+            raise ValueError(f"cycle period must be > 0 s, got {cycle_period_s}")
+        self.cycle_period_s = cycle_period_s
+        self.inertia = inertia_kg_m2
+        self.viscous = viscous_nm_s_per_rad
+        self.peak_torque_nm = peak_torque_nm
+        self.counts_per_rev = counts_per_rev
+        self.q = np.zeros(n) if initial_q_rad is None else np.array(initial_q_rad, dtype=float)
+        self.qd = np.zeros(n)
+        self.torque = np.zeros(n)
+        self.time_s = 0.0
+        self.syncs = 0
+        self._fb = BenchFeedback(np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(n), np.zeros(n, bool))
+
+    def sync(self, target_torque_unm: np.ndarray, enabled: np.ndarray) -> BenchFeedback:
+        dt = self.cycle_period_s
+        # Exact solution of J qd' = tau - b qd over dt with tau constant.
+        a = self.viscous / self.inertia
+        decay = math.exp(-a * dt)
+        qd_inf = self.torque / self.viscous
+        self.q += qd_inf * dt + (self.qd - qd_inf) * (1.0 - decay) / a
+        self.qd = qd_inf + (self.qd - qd_inf) * decay
+        self.time_s += dt
+        self.syncs += 1
+        wanted = np.where(enabled, target_torque_unm * 1e-6, 0.0)
+        self.torque = np.clip(wanted, -self.peak_torque_nm, self.peak_torque_nm)
+        fb = self._fb
+        fb.torque_limited[:] = np.abs(wanted) > self.peak_torque_nm
+        fb.torque_actual_nm[:] = self.torque
+        for i in range(len(self.q)):
+            fb.position_counts[i] = rad_to_counts(float(self.q[i]), self.counts_per_rev, 0, 1)
+            fb.velocity_counts_per_s[i] = round(float(self.qd[i]) * self.counts_per_rev / TWO_PI)
+        return fb

@@ -1,0 +1,586 @@
+"""One emulated CiA 402 servo drive on the bus (CiA 301 node + CiA 402 drive).
+
+The node is a functional core: it owns no bus and no clock. The emulator hands it the
+frames addressed to it and the current wall time, and the node answers through the
+``send(cob_id, data)`` callable it was built with. The SYNC cycle is split in two calls
+around the shared plant (DESIGN, bus protocol, lock-step)::
+
+    torque_unm, enabled = node.sync_command(now)   # apply RPDOs received since the last SYNC
+    feedback = plant.sync(torques, enables)        # integrate, apply new torque, sample encoders
+    node.sync_feedback(position, velocity, torque_nm, limited, now)  # update OD, protect, TPDOs
+
+Everything the node knows about its objects (type, access, default, limits) comes from
+the EDS through :class:`~drivers.cia402.od.DriveDictionary`; the node only adds the
+behaviour of the objects that have one (controlword, mode, PDO parameters, ...).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+from drivers.cia402 import cob
+from drivers.cia402.abort import AbortCode
+from drivers.cia402.emcy import EmcyCode, emcy_frame, emcy_meaning, register_bits_for
+from drivers.cia402.nmt import NmtCommand, NmtState
+from drivers.cia402.od import DriveDictionary, ObjectAccessError, ObjectEntry, Value
+from drivers.cia402.statemachine import Mode, State, Status, next_state, power_stage_on
+from drivers.units import nm_to_micro_nm
+from plant_emulator.drive import pdo
+from plant_emulator.drive.report import FaultRecord, NodeReport, TrafficCounters
+from plant_emulator.drive.sdo_server import SdoServer
+
+Send = Callable[[int, bytes], None]
+
+# Objects with behaviour (their types and access still come from the EDS).
+ERROR_REGISTER = (0x1001, 0)
+ERROR_HISTORY = 0x1003
+COB_ID_SYNC = (0x1005, 0)
+CYCLE_PERIOD_US = (0x1006, 0)
+COB_ID_EMCY = (0x1014, 0)
+HEARTBEAT_MS = (0x1017, 0)
+TARGET_TORQUE_UNM = (0x2071, 0)
+TORQUE_ACTUAL_UNM = (0x2077, 0)
+PROTECTION = 0x2100  # :01 RPDO watchdog, :02 SYNC watchdog periods, :03 lock-step ms, :04 rpm, :05 action
+FAULT_INJECTION = (0x2F00, 0)
+TRAFFIC_COUNTERS = 0x2F01
+ERROR_CODE = (0x603F, 0)
+CONTROLWORD = (0x6040, 0)
+STATUSWORD = (0x6041, 0)
+QUICK_STOP_OPTION = (0x605A, 0)
+MODE = (0x6060, 0)
+MODE_DISPLAY = (0x6061, 0)
+POSITION_ACTUAL = (0x6064, 0)
+VELOCITY_ACTUAL = (0x606C, 0)
+TARGET_TORQUE_PERMILLE = (0x6071, 0)
+RATED_TORQUE_MNM = (0x6076, 0)
+TORQUE_ACTUAL_PERMILLE = (0x6077, 0)
+ENCODER_INCREMENTS = (0x608F, 1)
+MOTOR_REVOLUTIONS = (0x608F, 2)
+
+ACCEPTED_MODES = frozenset((Mode.NONE, Mode.CYCLIC_SYNC_TORQUE))
+
+
+class DriveNode:
+    """A CiA 402 drive in cyclic synchronous torque mode, node id ``node_id``.
+
+    ``lockstep`` selects how the SYNC-loss watchdog measures time: in lock-step the
+    plant's time moves only on SYNC, so the watchdog is a wall-time timeout
+    (0x2100:03, ms); otherwise it is 0x2100:02 nominal periods of 0x1006.
+    """
+
+    def __init__(self, node_id: int, send: Send, *, dictionary: DriveDictionary | None = None,
+                 lockstep: bool = True, sdo_timeout_s: float = 1.0):
+        self.node_id = cob.check_node_id(node_id)
+        self._send_raw = send
+        self.od = dictionary or DriveDictionary.from_eds(node_id=node_id)
+        self.lockstep = lockstep
+        self.traffic = TrafficCounters()
+        self.faults: list[FaultRecord] = []
+        self._values: dict[tuple[int, int], Value] = self.od.defaults()
+        self._channels = pdo.discover_channels(self.od)
+        self._rpdos = [c for c in self._channels if not c.transmit]
+        self._tpdos = [c for c in self._channels if c.transmit]
+        self._channel_by_index = {}
+        for c in self._channels:
+            self._channel_by_index[c.comm_index] = c
+            self._channel_by_index[c.map_index] = c
+        self.sdo = SdoServer(self.od, self._sdo_read, self._sdo_write, self._send_sdo, sdo_timeout_s)
+        self.nmt_state = NmtState.INITIALISING
+        self.state = State.NOT_READY_TO_SWITCH_ON
+        self._previous_controlword = 0
+        self._now = 0.0
+        self._next_heartbeat = math.inf
+        self._limited = False
+        self._rpdo_since_sync = False
+        self._syncs_without_rpdo = 0
+        self._sync_armed = False
+        self._last_sync_s = -math.inf
+        self.syncs = 0
+        self.tpdos_sent = 0
+        self.emcy_sent = 0
+        self.boots = 0
+        #: Incremented when a COB-ID the emulator routes on changes.
+        self.routing_version = 0
+        self._refresh_channels()
+
+    # ================================================================== lifecycle / NMT
+
+    def boot(self, now: float) -> None:
+        """Power-on: initialise, send the boot-up message, enter PRE-OPERATIONAL."""
+        self._now = now
+        self.boots += 1
+        self.sdo.cancel()
+        self.nmt_state = NmtState.INITIALISING
+        self._send_raw(cob.heartbeat(self.node_id), bytes((NmtState.INITIALISING,)))
+        self.nmt_state = NmtState.PRE_OPERATIONAL
+        # Transition 1: self-test done, the drive waits for the master.
+        self._set_state(State.SWITCH_ON_DISABLED)
+        self._restart_heartbeat()
+
+    def on_nmt(self, data: bytes | bytearray, now: float) -> None:
+        """An NMT node-control frame (COB-ID 0x000), addressed or broadcast."""
+        self._now = now
+        if len(data) != 2:
+            self.traffic.nmt_wrong_length += 1
+            return
+        command, target = data[0], data[1]
+        if target not in (0, self.node_id):
+            return
+        if command == NmtCommand.START:
+            if self.nmt_state != NmtState.OPERATIONAL:
+                for c in self._tpdos:
+                    c.sync_counter = 0
+                self.nmt_state = NmtState.OPERATIONAL
+        elif command == NmtCommand.STOP:
+            self._leave_operational(NmtState.STOPPED)
+            self.sdo.cancel()
+        elif command == NmtCommand.ENTER_PRE_OPERATIONAL:
+            self._leave_operational(NmtState.PRE_OPERATIONAL)
+        elif command == NmtCommand.RESET_NODE:
+            self._leave_operational(NmtState.INITIALISING)
+            self._values = self.od.defaults()
+            self.state = State.NOT_READY_TO_SWITCH_ON
+            self._previous_controlword = 0
+            self._limited = False
+            self._refresh_channels()
+            self.boot(now)
+        elif command == NmtCommand.RESET_COMMUNICATION:
+            self._leave_operational(NmtState.INITIALISING)
+            for key, default in self.od.defaults().items():
+                if 0x1000 <= key[0] < 0x2000:
+                    self._values[key] = default
+            self._refresh_channels()
+            self.boots += 1
+            self.sdo.cancel()
+            self._send_raw(cob.heartbeat(self.node_id), bytes((NmtState.INITIALISING,)))
+            self.nmt_state = NmtState.PRE_OPERATIONAL
+            self._restart_heartbeat()
+        else:
+            self.traffic.nmt_wrong_length += 1
+
+    def _leave_operational(self, new_state: NmtState) -> None:
+        was = self.nmt_state
+        self.nmt_state = new_state
+        if was == NmtState.OPERATIONAL and new_state != NmtState.OPERATIONAL and power_stage_on(self.state):
+            # CiA 402 "abort connection option": what to do when the master's link is lost.
+            action = int(self._values[(PROTECTION, 5)])
+            if action == 1:
+                self._fault(EmcyCode.COMMUNICATION, "NMT left OPERATIONAL while the drive was enabled")
+            elif action == 2:
+                self._set_state(State.SWITCH_ON_DISABLED)
+            elif action == 3:
+                self._set_state(State.QUICK_STOP_ACTIVE)
+
+    # ================================================================== frames
+
+    def receive_ids(self) -> list[int]:
+        """Identifiers this node consumes besides NMT and SYNC: its SDO request and valid RPDOs."""
+        return [cob.sdo_request(self.node_id)] + [c.cob_id for c in self._rpdos if c.valid]
+
+    def on_frame(self, cob_id: int, data: bytes | bytearray, now: float, *, is_remote: bool = False) -> bool:
+        """A frame for this node; returns False if the identifier is not one of its own.
+
+        A data frame on one of this node's TPDO identifiers is not for it (returns False);
+        a remote request for it is counted, since this drive answers no RTR.
+        """
+        if cob_id == cob.sdo_request(self.node_id):
+            channel = None
+        else:
+            channel = next((c for c in self._channels if c.valid and c.cob_id == cob_id), None)
+            if channel is None or channel.transmit and not is_remote:
+                return False
+        self._now = now
+        if is_remote:
+            self.traffic.rtr += 1
+            return True
+        if self.nmt_state == NmtState.STOPPED:
+            self.traffic.ignored_in_stopped += 1
+            return True
+        if channel is None:
+            self.sdo.handle(data, now)
+            self._mirror_sdo_counters()
+        else:
+            self._on_rpdo(channel, data)
+        return True
+
+    def _on_rpdo(self, channel: pdo.PdoChannel, data: bytes | bytearray) -> None:
+        if self.nmt_state != NmtState.OPERATIONAL:
+            self.traffic.pdo_not_operational += 1
+            return
+        if len(data) != channel.length or channel.length == 0:
+            self.traffic.rpdo_wrong_length += 1
+            return
+        self.traffic.rpdo_received += 1
+        if channel.synchronous:
+            channel.received = bytes(data)  # takes effect at the next SYNC
+        else:
+            self._apply_rpdo(channel, bytes(data))
+            self._rpdo_since_sync = True
+            self._after_change()
+
+    def _apply_rpdo(self, channel: pdo.PdoChannel, data: bytes) -> None:
+        for entry, value in zip(channel.entries, channel.codec.unpack(data)):
+            if entry.high is not None and value > entry.high:
+                value = entry.high  # a PDO cannot be refused: saturate to the EDS limits
+            elif entry.low is not None and value < entry.low:
+                value = entry.low
+            try:
+                self._write_value(entry, value)
+            except ObjectAccessError:
+                # A state-dependent refusal (e.g. the mode while enabled) has no answer
+                # channel in a PDO: the value is ignored, as a real drive does.
+                pass
+
+    # ================================================================== SYNC
+
+    @property
+    def sync_cob_id(self) -> int:
+        return int(self._values[COB_ID_SYNC]) & cob.COB_ID_MASK_11
+
+    def sync_command(self, now: float) -> tuple[int, bool]:
+        """First half of a SYNC: apply the synchronous RPDOs, run the RPDO watchdog.
+
+        Returns the target torque [micro N m] the plant applies from this SYNC on, and
+        whether torque is enabled (operation enabled in cyclic synchronous torque mode).
+        """
+        self._now = now
+        self.syncs += 1
+        self._last_sync_s = now
+        if self.nmt_state == NmtState.OPERATIONAL:
+            for c in self._rpdos:
+                if c.received is not None:
+                    data, c.received = c.received, None
+                    self._apply_rpdo(c, data)
+                    self._rpdo_since_sync = True
+        self._advance_automatic()
+        if self.state == State.OPERATION_ENABLED:
+            self._sync_armed = True
+            if self._rpdo_since_sync:
+                self._syncs_without_rpdo = 0
+            else:
+                self._syncs_without_rpdo += 1
+            limit = int(self._values[(PROTECTION, 1)])
+            if limit and self._syncs_without_rpdo >= limit:
+                self._fault(EmcyCode.RPDO_TIMEOUT,
+                            f"no valid RPDO for {self._syncs_without_rpdo} SYNC periods")
+        self._rpdo_since_sync = False
+        self._after_change()
+        enabled = self.torque_enabled
+        return (int(self._values[TARGET_TORQUE_UNM]) if enabled else 0), enabled
+
+    @property
+    def torque_enabled(self) -> bool:
+        return (self.state == State.OPERATION_ENABLED
+                and int(self._values[MODE_DISPLAY]) == Mode.CYCLIC_SYNC_TORQUE)
+
+    def sync_feedback(self, position_counts: int, velocity_counts_per_s: int, torque_actual_nm: float,
+                      torque_limited: bool, now: float | None = None) -> None:
+        """Second half of a SYNC: latch the encoder, protect, send the synchronous TPDOs."""
+        if now is not None:
+            self._now = now
+        v = self._values
+        v[POSITION_ACTUAL] = _saturate_i32(int(position_counts))
+        v[VELOCITY_ACTUAL] = _saturate_i32(int(velocity_counts_per_s))
+        v[TORQUE_ACTUAL_UNM] = nm_to_micro_nm(float(torque_actual_nm))
+        rated_mnm = int(v[RATED_TORQUE_MNM]) or 1
+        permille = round(float(torque_actual_nm) * 1e6 / rated_mnm)
+        v[TORQUE_ACTUAL_PERMILLE] = max(-32768, min(32767, permille))
+        self._limited = bool(torque_limited)
+        if power_stage_on(self.state):
+            rpm = abs(int(velocity_counts_per_s)) * 60.0 * int(v[MOTOR_REVOLUTIONS]) / int(v[ENCODER_INCREMENTS])
+            limit_rpm = int(v[(PROTECTION, 4)])
+            if rpm > limit_rpm:
+                self._fault(EmcyCode.VELOCITY_CONTROLLER, f"overspeed {rpm:.0f} rpm > {limit_rpm} rpm")
+        self._after_change()
+        if self.nmt_state == NmtState.OPERATIONAL:
+            for c in self._tpdos:
+                if not c.valid or not c.synchronous:
+                    continue
+                if c.transmission_type == 0:
+                    data = self._pack(c)
+                    if data != c.last_data:
+                        self._transmit(c, data)
+                    continue
+                c.sync_counter += 1
+                if c.sync_counter >= c.transmission_type:
+                    c.sync_counter = 0
+                    self._transmit(c, self._pack(c))
+
+    # ================================================================== time
+
+    def poll(self, now: float) -> None:
+        """Timers: heartbeat, event timers and inhibit times, SDO timeout, SYNC watchdog."""
+        self._now = now
+        self.sdo.poll(now)
+        if self.nmt_state != NmtState.INITIALISING and now >= self._next_heartbeat:
+            self._send_raw(cob.heartbeat(self.node_id), bytes((int(self.nmt_state),)))
+            period = int(self._values[HEARTBEAT_MS]) * 1e-3
+            self._next_heartbeat += period
+            if self._next_heartbeat <= now:
+                self._next_heartbeat = now + period
+        if self._sync_armed and self.state == State.OPERATION_ENABLED:
+            timeout = self.sync_timeout_s()
+            if timeout and now - self._last_sync_s > timeout:
+                self._fault(EmcyCode.SYNC_CONTROLLER,
+                            f"no SYNC for {(now - self._last_sync_s) * 1e3:.0f} ms")
+        self._advance_automatic()
+        self._after_change()
+        if self.nmt_state == NmtState.OPERATIONAL:
+            for c in self._tpdos:
+                if c.valid and not c.synchronous and c.event_timer_s and now - c.last_tx_s >= c.event_timer_s:
+                    c.event_pending = True
+            self._send_event_tpdos()
+
+    def sync_timeout_s(self) -> float:
+        """The SYNC-loss watchdog time (0 = off)."""
+        if self.lockstep:
+            return int(self._values[(PROTECTION, 3)]) * 1e-3
+        periods = int(self._values[(PROTECTION, 2)])
+        return periods * int(self._values[CYCLE_PERIOD_US]) * 1e-6
+
+    # ================================================================== faults
+
+    def inject_fault(self, code: int, text: str = "") -> None:
+        """Raise a drive fault from outside (fault injection, plant-side failures)."""
+        self._fault(code, text or "injected fault")
+        self._after_change()
+
+    def _fault(self, code: int, text: str) -> None:
+        code = int(code)
+        self.faults.append(FaultRecord(self._now, code, text))
+        v = self._values
+        v[ERROR_CODE] = code
+        v[ERROR_REGISTER] = int(v[ERROR_REGISTER]) | register_bits_for(code)
+        self._push_error_history(code)
+        self._send_emcy(code)
+        if self.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+            self._set_state(State.FAULT_REACTION_ACTIVE)
+
+    def _push_error_history(self, code: int) -> None:
+        subs = [s for s in self.od.subindices(ERROR_HISTORY) if s > 0]
+        for s in reversed(subs[1:]):
+            self._values[(ERROR_HISTORY, s)] = self._values[(ERROR_HISTORY, s - 1)]
+        self._values[(ERROR_HISTORY, subs[0])] = code & 0xFFFF
+        self._values[(ERROR_HISTORY, 0)] = min(len(subs), int(self._values[(ERROR_HISTORY, 0)]) + 1)
+
+    def _send_emcy(self, code: int) -> None:
+        raw = int(self._values[COB_ID_EMCY])
+        if raw & cob.COB_INVALID or self.nmt_state not in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL):
+            return
+        self.emcy_sent += 1
+        self._send_raw(raw & cob.COB_ID_MASK_11, emcy_frame(code, int(self._values[ERROR_REGISTER])))
+
+    def _clear_fault(self) -> None:
+        self._values[ERROR_CODE] = 0
+        self._values[ERROR_REGISTER] = 0
+        self._send_emcy(EmcyCode.NO_ERROR)
+
+    # ================================================================== state machine
+
+    def _set_state(self, new: State) -> None:
+        old = self.state
+        if new == old:
+            return
+        self.state = new
+        if new == State.OPERATION_ENABLED:
+            self._syncs_without_rpdo = 0
+            self._sync_armed = False
+        if old == State.FAULT and new == State.SWITCH_ON_DISABLED:
+            self._clear_fault()
+        if new != State.OPERATION_ENABLED:
+            self._sync_armed = False
+
+    def _advance_automatic(self) -> None:
+        """Transitions the drive makes by itself (CiA 402-2 transitions 1, 12, 14)."""
+        if self.state == State.NOT_READY_TO_SWITCH_ON and self.nmt_state != NmtState.INITIALISING:
+            self._set_state(State.SWITCH_ON_DISABLED)
+        elif self.state == State.FAULT_REACTION_ACTIVE:
+            # Torque is already off (torque mode): the reaction is complete.
+            self._set_state(State.FAULT)
+        elif self.state == State.QUICK_STOP_ACTIVE and int(self._values[QUICK_STOP_OPTION]) < 5:
+            self._set_state(State.SWITCH_ON_DISABLED)
+
+    def _statusword(self) -> int:
+        s = int(self.state)
+        if self.state in (State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED,
+                          State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
+            s |= Status.VOLTAGE_ENABLED
+        s |= Status.REMOTE
+        if self._limited:
+            s |= Status.INTERNAL_LIMIT_ACTIVE | Status.WARNING
+        if self.torque_enabled:
+            s |= Status.DRIVE_FOLLOWS_COMMAND
+            if not self._limited:
+                s |= Status.TARGET_REACHED
+        return s
+
+    @property
+    def statusword(self) -> int:
+        return int(self._values[STATUSWORD])
+
+    # ================================================================== object access
+
+    def read(self, index: int, subindex: int = 0) -> Value:
+        """Local read of an object's value (no access check): for the emulator and tests."""
+        entry = self.od.entry(index, subindex)
+        if index == TRAFFIC_COUNTERS and subindex > 0:
+            return self._counter(subindex)
+        return self._values[(entry.index, entry.subindex)]
+
+    def write(self, index: int, subindex: int, value: Value) -> None:
+        """Local write with the drive's behaviour (no access check): e.g. the plant's limits."""
+        self._write_value(self.od.entry(index, subindex), value, local=True)
+        self._after_change()
+
+    def _counter(self, subindex: int) -> int:
+        self._mirror_sdo_counters()
+        t = self.traffic
+        return {1: t.sdo_malformed, 2: t.sdo_aborts_sent, 3: t.rpdo_wrong_length,
+                4: t.pdo_not_operational, 5: t.nmt_wrong_length + t.sync_wrong_length,
+                6: t.rtr, 7: t.ignored_in_stopped}[subindex]
+
+    def _sdo_read(self, entry: ObjectEntry) -> bytes:
+        if entry.index == TRAFFIC_COUNTERS and entry.subindex > 0:
+            return entry.encode(self._counter(entry.subindex))
+        return entry.encode(self._values[(entry.index, entry.subindex)])
+
+    def _sdo_write(self, entry: ObjectEntry, data: bytes) -> None:
+        value = entry.decode(data)
+        entry.check_range(value)
+        self._write_value(entry, value)
+        self._after_change()
+
+    def _write_value(self, entry: ObjectEntry, value: Value, local: bool = False) -> None:
+        """Store a value, with the behaviour of the object (may refuse with ObjectAccessError)."""
+        key = (entry.index, entry.subindex)
+        index, sub = key
+        v = self._values
+        channel = self._channel_by_index.get(index)
+        if channel is not None:
+            if pdo.is_pdo_comm(index):
+                pdo.check_comm_write(channel, sub, int(value))
+            else:
+                pdo.check_mapping_write(self.od, channel, sub, int(value), self._value_of)
+            v[key] = value
+            channel.refresh(self.od, self._value_of)
+            self.routing_version += 1
+            return
+        if key == CONTROLWORD:
+            v[key] = value
+            qs = int(v[QUICK_STOP_OPTION])
+            self._set_state(next_state(self.state, int(value), self._previous_controlword, qs))
+            self._previous_controlword = int(value)
+            return
+        if key == MODE:
+            if int(value) not in ACCEPTED_MODES:
+                raise ObjectAccessError(AbortCode.INVALID_VALUE, index, sub,
+                                        f"mode {value} not supported: 10 (cyclic synchronous torque) or 0")
+            if self.state == State.OPERATION_ENABLED and int(value) != int(v[MODE_DISPLAY]):
+                raise ObjectAccessError(AbortCode.CANNOT_STORE_DEVICE_STATE, index, sub,
+                                        "the mode cannot change while operation is enabled")
+            v[key] = value
+            v[MODE_DISPLAY] = value
+            return
+        if index == ERROR_HISTORY and sub == 0:
+            if int(value) != 0:
+                raise ObjectAccessError(AbortCode.INVALID_VALUE, index, sub, "write 0 to clear the history")
+            for s in self.od.subindices(ERROR_HISTORY):
+                v[(ERROR_HISTORY, s)] = 0
+            return
+        if key == COB_ID_SYNC:
+            if int(value) & (cob.COB_SYNC_GENERATOR | cob.COB_EXTENDED) or int(value) & 0x1FFF_F800:
+                raise ObjectAccessError(AbortCode.INVALID_VALUE, index, sub,
+                                        "this drive consumes SYNC only, with an 11-bit identifier")
+            v[key] = value
+            self.routing_version += 1
+            return
+        if key == COB_ID_EMCY:
+            if int(value) & cob.COB_EXTENDED or int(value) & 0x1FFF_F800:
+                raise ObjectAccessError(AbortCode.INVALID_VALUE, index, sub, "11-bit identifiers only")
+            v[key] = value
+            return
+        if key == HEARTBEAT_MS:
+            v[key] = value
+            self._restart_heartbeat()
+            return
+        if key == FAULT_INJECTION:
+            v[key] = value
+            if int(value):
+                self._fault(int(value), f"injected over SDO: {emcy_meaning(int(value))}")
+            return
+        if key == TARGET_TORQUE_PERMILLE:
+            v[key] = value
+            v[TARGET_TORQUE_UNM] = int(value) * int(v[RATED_TORQUE_MNM])  # per mille x mN m = micro N m
+            return
+        if key == TARGET_TORQUE_UNM:
+            v[key] = value
+            rated = int(v[RATED_TORQUE_MNM]) or 1
+            v[TARGET_TORQUE_PERMILLE] = max(-32768, min(32767, round(int(value) / rated)))
+            return
+        v[key] = value
+
+    def _value_of(self, index: int, subindex: int) -> Value:
+        return self._values[(index, subindex)]
+
+    # ================================================================== internals
+
+    def _refresh_channels(self) -> None:
+        for c in self._channels:
+            c.refresh(self.od, self._value_of)
+        self.routing_version += 1
+        self._values[STATUSWORD] = self._statusword()
+
+    def _restart_heartbeat(self) -> None:
+        period = int(self._values[HEARTBEAT_MS]) * 1e-3
+        self._next_heartbeat = self._now + period if period > 0 else math.inf
+
+    def _after_change(self) -> None:
+        """Recompute the statusword and send the event-driven TPDOs whose data changed."""
+        self._values[STATUSWORD] = self._statusword()
+        if self.nmt_state != NmtState.OPERATIONAL:
+            return
+        for c in self._tpdos:
+            if c.valid and not c.synchronous and self._pack(c) != c.last_data:
+                c.event_pending = True
+        self._send_event_tpdos()
+
+    def _send_event_tpdos(self) -> None:
+        for c in self._tpdos:
+            if c.event_pending and c.valid and not c.synchronous:
+                if self._now - c.last_tx_s < c.inhibit_time_s:
+                    continue  # sent by poll() once the inhibit time has passed
+                self._transmit(c, self._pack(c))
+
+    def _pack(self, c: pdo.PdoChannel) -> bytes:
+        v = self._values
+        return c.codec.pack(*[v[(e.index, e.subindex)] for e in c.entries])
+
+    def _transmit(self, c: pdo.PdoChannel, data: bytes) -> None:
+        c.last_data = data
+        c.last_tx_s = self._now
+        c.event_pending = False
+        self.tpdos_sent += 1
+        self._send_raw(c.cob_id, data)
+
+    def _send_sdo(self, data: bytes) -> None:
+        self._send_raw(cob.sdo_response(self.node_id), data)
+
+    def _mirror_sdo_counters(self) -> None:
+        self.traffic.sdo_requests = self.sdo.requests
+        self.traffic.sdo_malformed = self.sdo.malformed
+        self.traffic.sdo_aborts_sent = self.sdo.aborts_sent
+
+    def report(self) -> NodeReport:
+        from drivers.cia402.statemachine import state_name
+
+        self._mirror_sdo_counters()
+        return NodeReport(
+            node_id=self.node_id, nmt_state=self.nmt_state.name, cia402_state=state_name(self.statusword),
+            statusword=self.statusword, mode_display=int(self._values[MODE_DISPLAY]), syncs=self.syncs,
+            tpdos_sent=self.tpdos_sent, emcy_sent=self.emcy_sent, boots=self.boots,
+            faults=list(self.faults), traffic=TrafficCounters(**vars(self.traffic)))
+
+
+def _saturate_i32(x: int) -> int:
+    return -(2**31) if x < -(2**31) else (2**31 - 1 if x > 2**31 - 1 else x)
