@@ -246,3 +246,15 @@ def frame_time_s(
     )
     return phase_time_s(bits, timing)
 
+
+
+def frame_time_table(
+    timing: BitTiming, *, fd: bool = False, brs: bool = False, extended: bool = False
+) -> tuple[float, ...]:
+    """Worst-case wire time [s] by payload length, ``table[n]`` for ``n`` bytes.
+
+    For a hot path (an emulator holding the bus per frame): computed once, then a tuple
+    index per frame, no allocation. Index 0..8 for classic CAN, 0..64 for CAN FD.
+    """
+    limit = CANFD_MAX_DLEN if fd else CAN_MAX_DLEN
+    return tuple(frame_time_s(n, timing, fd=fd, brs=brs, extended=extended) for n in range(limit + 1))

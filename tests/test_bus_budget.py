@@ -339,3 +339,12 @@ def test_cli_bad_bitrate(capsys):
         main(["bus-budget", "--bitrate", "fast"])
     assert info.value.code == 2
     assert "not a bit rate" in capsys.readouterr().err
+
+
+def test_frame_time_table_matches_frame_time():
+    timing = BitTiming(1_000_000, 5_000_000)
+    table = cf.frame_time_table(timing, fd=True, brs=True)
+    assert len(table) == 65
+    assert table[8] == pytest.approx(56.6e-6)
+    assert table[10] == table[12]  # padded to the DLC length
+    assert cf.frame_time_table(BitTiming())[8] == pytest.approx(135e-6)
