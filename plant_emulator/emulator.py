@@ -31,6 +31,7 @@ import numpy as np
 
 from drivers.cia402 import cob
 from drivers.cia402.od import DriveDictionary
+from drivers.units import nm_to_micro_nm
 from plant_emulator.drive import DriveNode, NodeReport
 
 
@@ -116,6 +117,9 @@ class Emulator:
         self._started = False
         self._t0 = 0.0
         self._period_checked = False
+        # The unit kernels compile (or load from numba's cache) on first call; do it now
+        # rather than inside the first SYNC, where it would stall the heartbeats.
+        nm_to_micro_nm(0.0)
 
     # ------------------------------------------------------------------ control
 
