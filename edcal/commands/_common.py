@@ -1,0 +1,52 @@
+"""Arguments and output helpers shared by the sub-commands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from rich.console import Console
+
+
+def add_robot_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", metavar="PATH", help="robot description TOML (default: the shipped Dual-V description)")
+
+
+def add_controller_config_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--controller-config",
+        metavar="PATH",
+        help="controller configuration TOML (default: the shipped gains; see rt_controller/data/)",
+    )
+
+
+def positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive number")
+    return v
+
+
+def console(stderr: bool = False) -> Console:
+    """A console for human output. Markup is off: units like "[rad]" must print as written."""
+    return Console(stderr=stderr, highlight=False, markup=False)
+
+
+def emit_json(path: str | None, data) -> None:
+    from edcal.runs import write_json
+
+    write_json(path, data)
+
+
+def err(msg: str) -> None:
+    print(msg, file=sys.stderr)
+
+
+def dumps(data) -> str:
+    from edcal.runs import _jsonable
+
+    return json.dumps(data, indent=2, default=_jsonable)

@@ -1,0 +1,113 @@
+"""What every kind of run shares: preparing the controller from the user's arguments, and the
+result record (the JSON keys of ``edcal simulate`` / ``edcal run``)."""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dualv.description import SCENARIOS, RobotDescription, load_description
+from dualv.errors import UserError
+from dualv.trajectory import Trajectory, build_trajectory
+from rt_controller.config import ControllerConfig, load_controller_config
+from rt_controller.controller import Controller
+from rt_controller.telemetry.record import empty_records
+
+DEFAULT_DURATION_S = 20.0
+
+
+@dataclass
+class PreparedRun:
+    desc: RobotDescription
+    config: ControllerConfig
+    trajectory: Trajectory
+    controller: Controller
+    scenario: str
+    records: np.ndarray | None
+
+
+def prepare_run(
+    controller: str,
+    scenario: str,
+    duration_s: float = DEFAULT_DURATION_S,
+    robot: str | None = None,
+    controller_config: str | None = None,
+    rate_hz: float | None = None,
+    keep_records: bool = True,
+) -> PreparedRun:
+    """Load and validate everything a run needs, before anything moves."""
+    if scenario not in SCENARIOS:
+        raise UserError(f"unknown scenario {scenario!r}: choose one of {', '.join(SCENARIOS)}")
+    if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and duration_s > 0):
+        raise UserError(f"--duration must be a positive number of seconds, got {duration_s}")
+    desc = load_description(robot)
+    overrides = {"loop.rate_hz": rate_hz} if rate_hz is not None else None
+    config = load_controller_config(controller, controller_config, overrides=overrides)
+    trajectory = build_trajectory(desc, config.rate_hz, duration_s)
+    records = empty_records(trajectory.n_samples) if keep_records else None
+    ctrl = Controller(config, desc, trajectory, records=records if records is not None else empty_records(1))
+    return PreparedRun(desc, config, trajectory, ctrl, scenario, records)
+
+
+def result_record(run: PreparedRun, cycles: int, wall_s: float, stop_reason: str, extra: dict | None = None) -> dict:
+    """The run's results: the keys the issue fixes, then context."""
+    res = run.controller.results()
+    stable = (
+        stop_reason == "completed"
+        and res["fk_failures"] == 0
+        and res["bad_steps"] == 0
+        and res["max_pose_error_m"] < 0.01
+    )
+    out = {
+        "controller": run.config.kind,
+        "scenario": run.scenario,
+        "rmse_xy_m": res["rmse_xy_m"],
+        "rmse_alpha_deg": res["rmse_alpha_deg"],
+        "theta_hat": res["theta_hat"],
+        "theta_lumped": [float(x) for x in run.desc.lumped_theta(run.scenario)],
+        "torque_rms_nm": res["torque_rms_nm"],
+        "max_abs_torque_nm": res["max_abs_torque_nm"],
+        "cycles": int(cycles),
+        "rate_hz": run.config.rate_hz,
+        "duration_s": cycles / run.config.rate_hz,
+        "wall_s": wall_s,
+        "stable": bool(stable),
+        "stop_reason": stop_reason,
+        "max_pose_error_m": res["max_pose_error_m"],
+        "max_abs_joint_error_rad": res["max_abs_joint_error_rad"],
+        "fk_failures": res["fk_failures"],
+        "robot": run.desc.name,
+        "gains": run.config.summary(),
+        "host": platform.node(),
+    }
+    if extra:
+        out.update(extra)
+    return out
+
+
+def write_json(path: str | None, data) -> None:
+    """Write ``data`` as JSON to ``path`` ('-' = stdout), creating parent folders."""
+    if path is None:
+        return
+    text = json.dumps(data, indent=2, default=_jsonable)
+    if path == "-":
+        print(text)
+        return
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_text(text + "\n")
+    tmp.replace(p)
+
+
+def _jsonable(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    raise TypeError(f"not JSON serialisable: {type(x)}")

@@ -1,0 +1,309 @@
+"""The emulated robot as the drives see it: one SYNC-driven step of dynamics, drive torque
+pipeline and encoders.
+
+:meth:`Plant.sync` is the single entry point, used unchanged by the in-process simulation and
+by the emulator on the bus, so the two are bit-for-bit identical. At SYNC k (DESIGN, cycle
+timeline, lock-step):
+
+1. integrate t_{k-1} -> t_k with the torque that was active (first-order drive lag toward the
+   clamped command, solved exactly inside every RK4 stage), in ``substeps`` RK4 steps;
+2. apply the new target torques (micro N m on the drive axis) latched by the drives: zero
+   when a drive's power stage is off, clamped to the peak torque, and folded back to the
+   continuous torque while the I^2 t accumulator is exhausted;
+3. sample the encoders (counts) and the drives' velocity estimate (counts/s, backward
+   difference over the SYNC period, zero at the first sample).
+
+The first SYNC only applies and samples (the plant's time starts there).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from dualv import kinematics as kin
+from dualv.description import RobotDescription, load_description
+from drivers import units
+from plant_emulator import dynamics as dyn
+
+# Layout of the float state array.
+ST_POSE = 0  # X (3)
+ST_POSE_DOT = 3  # X_dot (3)
+ST_TORQUE_ACTUAL = 6  # lagged joint torque at the current time (4) [N m]
+ST_TORQUE_COMMAND = 10  # clamped joint torque command the lag tends to (4) [N m]
+ST_I2T = 14  # I^2 t accumulators (4) [N^2 m^2 s]
+ST_TIME = 18  # plant time [s]
+ST_STARTED = 19  # 1.0 after the first SYNC
+ST_FAILED = 20  # 1.0 once the mechanism left the reachable workspace
+ST_SIZE = 21
+
+# Layout of the drive-parameter array.
+DP_PERIOD = 0  # SYNC period [s]
+DP_SUBSTEPS = 1
+DP_TORQUE_LAG = 2  # [s]; 0 = no lag
+DP_PEAK = 3  # [N m]
+DP_CONTINUOUS = 4  # [N m]
+DP_I2T_MAX = 5  # (peak^2 - continuous^2) * i2t_time
+DP_COUNTS_PER_REV = 6
+DP_SIZE = 7
+
+
+@dataclass
+class Feedback:
+    """What the drives read back at a SYNC (arrays reused between calls: copy to keep)."""
+
+    position_counts: np.ndarray  # int64 (4,)
+    velocity_counts_per_s: np.ndarray  # int64 (4,)
+    torque_actual_nm: np.ndarray  # float64 (4,), on the drive axis
+    torque_limited: np.ndarray  # bool (4,)
+
+
+@njit(cache=True)
+def _torque_at(cmd, actual0, lag, s, out):
+    """Lagged torque at time s after the start of a step (exact first-order response)."""
+    if lag > 0.0:
+        k = math.exp(-s / lag)
+        for i in range(4):
+            out[i] = cmd[i] + (actual0[i] - cmd[i]) * k
+    else:
+        for i in range(4):
+            out[i] = cmd[i]
+
+
+@njit(cache=True)
+def rk4_step(geo, pp, state, h, t0_in_period, lag, work):
+    """One RK4 step of length ``h`` of (X, X_dot) in ``state``; the lagged torque starts from
+    ``work[0]`` (4,) at ``t0_in_period`` seconds after the last command change. Returns False
+    if the mechanism leaves the reachable workspace."""
+    tau0 = work[0]
+    tau = work[1]
+    mass = work[2:5, 0:3]
+    force = work[5]
+    q = work[6]
+    qd = work[7]
+    k1v = work[8]
+    k2v = work[9]
+    k3v = work[10]
+    k4v = work[11]
+    pose = work[12]
+    pose_dot = work[13]
+    cmd = state[ST_TORQUE_COMMAND : ST_TORQUE_COMMAND + 4]
+    x0 = state[ST_POSE : ST_POSE + 3]
+    v0 = state[ST_POSE_DOT : ST_POSE_DOT + 3]
+    # k1
+    _torque_at(cmd, tau0, lag, t0_in_period, tau)
+    if not dyn.acceleration(geo, pp, x0, v0, tau, k1v[:3], mass, force[:3], q, qd):
+        return False
+    # k2
+    for j in range(3):
+        pose[j] = x0[j] + 0.5 * h * v0[j]
+        pose_dot[j] = v0[j] + 0.5 * h * k1v[j]
+    _torque_at(cmd, tau0, lag, t0_in_period + 0.5 * h, tau)
+    if not dyn.acceleration(geo, pp, pose[:3], pose_dot[:3], tau, k2v[:3], mass, force[:3], q, qd):
+        return False
+    # k3: position derivative is pose_dot of stage 2
+    for j in range(3):
+        pose[j] = x0[j] + 0.5 * h * (v0[j] + 0.5 * h * k1v[j])
+        pose_dot[j] = v0[j] + 0.5 * h * k2v[j]
+    if not dyn.acceleration(geo, pp, pose[:3], pose_dot[:3], tau, k3v[:3], mass, force[:3], q, qd):
+        return False
+    # k4
+    for j in range(3):
+        pose[j] = x0[j] + h * (v0[j] + 0.5 * h * k2v[j])
+        pose_dot[j] = v0[j] + h * k3v[j]
+    _torque_at(cmd, tau0, lag, t0_in_period + h, tau)
+    if not dyn.acceleration(geo, pp, pose[:3], pose_dot[:3], tau, k4v[:3], mass, force[:3], q, qd):
+        return False
+    # velocities of the stages: v0, v0 + h/2 k1, v0 + h/2 k2, v0 + h k3
+    for j in range(3):
+        x0[j] = x0[j] + h / 6.0 * (v0[j] + 2.0 * (v0[j] + 0.5 * h * k1v[j]) + 2.0 * (v0[j] + 0.5 * h * k2v[j]) + (v0[j] + h * k3v[j]))
+        v0[j] = v0[j] + h / 6.0 * (k1v[j] + 2.0 * k2v[j] + 2.0 * k3v[j] + k4v[j])
+    return True
+
+
+@njit(cache=True)
+def integrate(geo, pp, dp, state, duration, work):
+    """Advance the mechanism by ``duration`` seconds in ``substeps`` equal RK4 steps under
+    the active command, then move the lagged torque and the I^2 t accumulators along."""
+    n = int(dp[DP_SUBSTEPS])
+    h = duration / n
+    lag = dp[DP_TORQUE_LAG]
+    tau0 = work[0]
+    for i in range(4):
+        tau0[i] = state[ST_TORQUE_ACTUAL + i]
+    for step in range(n):
+        if not rk4_step(geo, pp, state, h, step * h, lag, work):
+            state[ST_FAILED] = 1.0
+            return False
+        # A robot coming to rest under friction decays its velocity exponentially into
+        # subnormal numbers, whose arithmetic is ~100x slower on x86: flush them.
+        for j in range(3):
+            if abs(state[ST_POSE_DOT + j]) < 1e-150:
+                state[ST_POSE_DOT + j] = 0.0
+    cmd = state[ST_TORQUE_COMMAND : ST_TORQUE_COMMAND + 4]
+    _torque_at(cmd, tau0, lag, duration, work[1])
+    cont2 = dp[DP_CONTINUOUS] * dp[DP_CONTINUOUS]
+    for i in range(4):
+        state[ST_TORQUE_ACTUAL + i] = work[1, i]
+        # I^2 t on the commanded (current-loop reference) torque, never below zero
+        acc = state[ST_I2T + i] + (cmd[i] * cmd[i] - cont2) * duration
+        state[ST_I2T + i] = acc if acc > 0.0 else 0.0
+    state[ST_TIME] += duration
+    return True
+
+
+@njit(cache=True)
+def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, prev_counts, out_pos, out_vel, out_torque, out_limited, work):
+    """One SYNC (see the module docstring). Returns False if the mechanism left the workspace
+    (the state is then frozen; the emulator reports it)."""
+    period = dp[DP_PERIOD]
+    ok = True
+    if state[ST_STARTED] != 0.0 and state[ST_FAILED] == 0.0:
+        ok = integrate(geo, pp, dp, state, period, work)
+    i2t_max = dp[DP_I2T_MAX]
+    for i in range(4):
+        target = 0.0
+        if enabled[i]:
+            target = directions[i] * units.micro_nm_to_nm(target_unm[i])
+        limit = dp[DP_PEAK] if state[ST_I2T + i] < i2t_max else dp[DP_CONTINUOUS]
+        limited = False
+        if target > limit:
+            target = limit
+            limited = True
+        elif target < -limit:
+            target = -limit
+            limited = True
+        state[ST_TORQUE_COMMAND + i] = target
+        out_limited[i] = limited
+    # encoders and velocity estimate at t_k
+    q = work[6]
+    status = kin.ik(geo, state[ST_POSE : ST_POSE + 3], q)
+    if status != kin.IK_OK:
+        state[ST_FAILED] = 1.0
+        ok = False
+    cpr = dp[DP_COUNTS_PER_REV]
+    first = state[ST_STARTED] == 0.0
+    for i in range(4):
+        c = units.rad_to_counts(q[i], cpr, offsets[i], directions[i]) if status == kin.IK_OK else prev_counts[i]
+        if first:
+            out_vel[i] = 0
+        else:
+            out_vel[i] = round((c - prev_counts[i]) / period)
+        prev_counts[i] = c
+        out_pos[i] = c
+        out_torque[i] = directions[i] * state[ST_TORQUE_ACTUAL + i]
+    state[ST_STARTED] = 1.0
+    return ok
+
+
+class Plant:
+    """The emulated Dual-V and its four drives' physical side (torque pipeline, encoders).
+
+    ``sync(target_torque_unm, enabled) -> Feedback`` once per SYNC; see the module docstring.
+    """
+
+    def __init__(
+        self,
+        desc: RobotDescription,
+        scenario: str = "nominal",
+        cycle_period_s: float = 1e-4,
+        substeps: int = 1,
+        friction: bool = True,
+        gravity: bool | None = None,
+        initial_pose=None,
+        initial_pose_dot=None,
+    ):
+        if not cycle_period_s > 0:
+            raise ValueError(f"cycle period must be positive, got {cycle_period_s}")
+        if int(substeps) < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        self.desc = desc
+        self.scenario = scenario
+        self.geo = desc.geometry()
+        self.pp = dyn.plant_parameters(desc, scenario, friction=friction, gravity=gravity)
+        self.dp = np.zeros(DP_SIZE)
+        self.dp[DP_PERIOD] = cycle_period_s
+        self.dp[DP_SUBSTEPS] = int(substeps)
+        self.dp[DP_TORQUE_LAG] = desc.torque_lag
+        self.dp[DP_PEAK] = desc.peak_torque
+        self.dp[DP_CONTINUOUS] = desc.continuous_torque
+        self.dp[DP_I2T_MAX] = (desc.peak_torque**2 - desc.continuous_torque**2) * desc.i2t_time
+        self.dp[DP_COUNTS_PER_REV] = desc.counts_per_rev
+        self.offsets = desc.joint_offset_counts.astype(np.int64).copy()
+        self.directions = desc.joint_direction.astype(np.int64).copy()
+        self.state = np.zeros(ST_SIZE)
+        pose = desc.home_pose if initial_pose is None else np.asarray(initial_pose, dtype=float)
+        self.state[ST_POSE : ST_POSE + 3] = pose
+        if initial_pose_dot is not None:
+            self.state[ST_POSE_DOT : ST_POSE_DOT + 3] = np.asarray(initial_pose_dot, dtype=float)
+        self._prev_counts = np.zeros(4, dtype=np.int64)
+        self._work = np.zeros((14, 4))
+        self.feedback = Feedback(
+            position_counts=np.zeros(4, dtype=np.int64),
+            velocity_counts_per_s=np.zeros(4, dtype=np.int64),
+            torque_actual_nm=np.zeros(4),
+            torque_limited=np.zeros(4, dtype=np.bool_),
+        )
+        self.ok = True
+
+    # -- the SYNC step -----------------------------------------------------------------
+    def sync(self, target_torque_unm: np.ndarray, enabled: np.ndarray) -> Feedback:
+        fb = self.feedback
+        self.ok = plant_sync(
+            self.geo,
+            self.pp,
+            self.dp,
+            self.state,
+            target_torque_unm,
+            enabled,
+            self.offsets,
+            self.directions,
+            self._prev_counts,
+            fb.position_counts,
+            fb.velocity_counts_per_s,
+            fb.torque_actual_nm,
+            fb.torque_limited,
+            self._work,
+        )
+        return fb
+
+    def advance(self, duration_s: float) -> bool:
+        """Integrate ``duration_s`` under the active command without a SYNC (real-time mode:
+        the plant follows the wall clock between SYNCs)."""
+        if self.state[ST_FAILED] != 0.0 or duration_s <= 0.0:
+            return self.state[ST_FAILED] == 0.0
+        return bool(integrate(self.geo, self.pp, self.dp, self.state, duration_s, self._work))
+
+    # -- inspection ----------------------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        return float(self.state[ST_TIME])
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.state[ST_POSE : ST_POSE + 3].copy()
+
+    @property
+    def pose_dot(self) -> np.ndarray:
+        return self.state[ST_POSE_DOT : ST_POSE_DOT + 3].copy()
+
+    @property
+    def failed(self) -> bool:
+        """True once the mechanism left its reachable workspace (integration stopped)."""
+        return bool(self.state[ST_FAILED] != 0.0)
+
+    def joint_positions(self) -> np.ndarray:
+        q = np.empty(4)
+        kin.ik(self.geo, self.state[ST_POSE : ST_POSE + 3], q)
+        return q
+
+    def energy(self) -> float:
+        return float(dyn.total_energy(self.geo, self.pp, self.state[ST_POSE : ST_POSE + 3], self.state[ST_POSE_DOT : ST_POSE_DOT + 3]))
+
+
+def build_plant(robot_path: str | None, scenario: str, cycle_period_s: float, **kwargs) -> Plant:
+    """The plant for a description file (None: the shipped default) and scenario."""
+    return Plant(load_description(robot_path), scenario=scenario, cycle_period_s=cycle_period_s, **kwargs)

@@ -1,0 +1,64 @@
+"""The controller as ros2_control sees one: ``update(k, q, q_dot) -> torque``, no I/O.
+
+It owns the law's parameters, the desired-trajectory terms computed before the loop, the
+adapted estimate theta_hat and the running criteria; the real-time loop (or the in-process
+simulation, or a lock-step run over the bus) only feeds it measurements and ships its command.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rt_controller import laws, tracking
+from rt_controller.desired_terms import build_desired_terms
+from rt_controller.telemetry.record import empty_records
+
+
+class Controller:
+    """One control law tracking one precomputed trajectory.
+
+    ``records`` is where each cycle's telemetry row is written (a full-run array for the
+    simulation, a ring for the real-time loop); ``update``/``post`` take the row index.
+    """
+
+    def __init__(self, config, desc, trajectory, records: np.ndarray | None = None):
+        if abs(trajectory.rate_hz - config.rate_hz) > 1e-9 * config.rate_hz:
+            raise ValueError(f"trajectory tabulated at {trajectory.rate_hz} Hz for a {config.rate_hz} Hz controller")
+        self.config = config
+        self.desc = desc
+        self.trajectory = trajectory
+        self.params = laws.law_parameters(config)
+        self.desired = build_desired_terms(desc, config, trajectory)
+        self.geo = desc.geometry()
+        self.theta_hat = np.array(config.theta_initial, dtype=float)
+        self.torque = np.zeros(4)
+        self.records = records if records is not None else empty_records(1)
+        self.metrics = tracking.new_metrics()
+        self._work = tracking.new_work()
+        self.bad_steps = 0
+
+    def reset(self) -> None:
+        self.theta_hat[:] = self.config.theta_initial
+        self.torque[:] = 0.0
+        self.metrics[:] = 0.0
+        self.bad_steps = 0
+
+    def update(self, k: int, q: np.ndarray, q_dot: np.ndarray, ri: int = 0) -> int:
+        """Compute ``self.torque`` for cycle ``k`` from the feedback sampled at SYNC k.
+
+        Returns a ``laws.STEP_*`` status; on a non-finite input or output the command is zero.
+        """
+        status = laws.control_step(self.params, self.desired, k, q, q_dot, self.theta_hat, self.torque, self.records, ri)
+        if status != laws.STEP_OK:
+            self.bad_steps += 1
+        return status
+
+    def post(self, ri: int = 0) -> int:
+        """After the command left: FK pose into the record, running criteria."""
+        return tracking.post_step(self.geo, self.records, ri, self.metrics, self._work)
+
+    def results(self) -> dict:
+        out = tracking.summarize(self.metrics)
+        out["theta_hat"] = [float(x) for x in self.theta_hat]
+        out["bad_steps"] = self.bad_steps
+        return out
