@@ -138,7 +138,9 @@ class Emulator:
         self._stop_requested = True
 
     def run(self, *, duration_s: float | None = None, max_syncs: int | None = None,
-            stop: Callable[[], bool] | None = None) -> EmulatorReport:
+            stop: Callable[[], bool] | None = None,
+            progress: Callable[[EmulatorReport], None] | None = None,
+            progress_interval_s: float = 5.0) -> EmulatorReport:
         """Serve the bus until stopped; returns the end report.
 
         Stops on :meth:`request_stop` (SIGINT/SIGTERM in ``edcal emulate``), after
@@ -147,6 +149,7 @@ class Emulator:
         if not self._started:
             self.start()
         deadline = self._t0 + duration_s if duration_s is not None else float("inf")
+        next_progress = self.clock() + progress_interval_s
         while not self._stop_requested:
             msg = self.bus.recv(timeout=self.recv_timeout_s)
             now = self.clock()
@@ -154,6 +157,11 @@ class Emulator:
                 self.handle(msg, now)
             if now >= self._next_poll:
                 self.poll(now)
+                if progress is not None and now >= next_progress:
+                    next_progress = now + progress_interval_s
+                    r = self.report_data
+                    r.plant_time_s = float(getattr(self.plant, "time_s", 0.0))
+                    progress(r)
             if now >= deadline:
                 self.request_stop("duration reached")
             elif max_syncs is not None and self.report_data.syncs >= max_syncs:

@@ -117,6 +117,7 @@ class DriveNode:
         # Transition 1: self-test done, the drive waits for the master.
         self._set_state(State.SWITCH_ON_DISABLED)
         self._restart_heartbeat()
+        self._after_change()
 
     def on_nmt(self, data: bytes | bytearray, now: float) -> None:
         """An NMT node-control frame (COB-ID 0x000), addressed or broadcast."""
@@ -131,7 +132,9 @@ class DriveNode:
             if self.nmt_state != NmtState.OPERATIONAL:
                 for c in self._tpdos:
                     c.sync_counter = 0
+                    c.last_data = None  # event-driven TPDOs report their data once on start
                 self.nmt_state = NmtState.OPERATIONAL
+                self._after_change()
         elif command == NmtCommand.STOP:
             self._leave_operational(NmtState.STOPPED)
             self.sdo.cancel()
