@@ -1,0 +1,708 @@
+"""``UVCanBus``: a virtual CAN channel between processes of one machine, in user space.
+
+Each bus instance is one node. A node owns a listening AF_UNIX SOCK_STREAM socket in the
+channel directory (see :mod:`drivers.uvcan.channel_dir`) and one outgoing connection to
+every other node; ``send`` writes the frame once on each connection, ``recv`` reads the
+incoming connections that are ready (one epoll set, whose fd is ``fileno()``).
+
+Why connections and not one AF_UNIX datagram socket per node: an unconnected datagram
+socket queues at most ``net.unix.max_dgram_qlen`` datagrams (10 by default), so a receiver
+that stalls for 100 us at 10 kHz x 9 frames per cycle would already lose frames, and
+raising the limit needs root. A connection's queue is bounded by the sending socket's
+buffer instead (about 270 writes with the default 208 KiB), separately for each pair of
+nodes, so a dead or stopped receiver fills only its own connection: the sender gets EAGAIN
+there, counts a drop and carries on to the others without waiting. The kernel tells the
+survivors when a node dies (EPIPE on send, end of file on receive), even after SIGKILL.
+
+Why a byte stream and not SOCK_SEQPACKET: one ``recv_into`` returns every frame that is
+queued, so a receiver that fell behind catches up at one system call per burst instead of
+one per frame, and :meth:`UVCanBus.send_many` writes a whole cycle's frames with one call
+per peer. Frames are delimited by their header (:mod:`drivers.uvcan.wire`). A small write
+is queued as one buffer, all or nothing; should the kernel ever accept only part of one,
+the rest is kept and written before anything else to that peer, so framing never breaks.
+
+Frames read in one burst wait in a short software queue; an eventfd in the epoll set keeps
+``fileno()`` readable while that queue is not empty, so select/asyncio users (python-can's
+Notifier) never sleep on frames that were already read.
+"""
+
+from __future__ import annotations
+
+import collections
+import errno
+import fcntl
+import os
+import select
+import socket
+import sys
+import termios
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Optional
+
+from can import BusABC, CanProtocol, Message
+
+from . import wire
+from .channel_dir import GENERATION_SLICE as _GEN_SLICE
+from .channel_dir import ChannelDir, ensure_base_dir, list_channels, resolve_base_dir, validate_channel
+from .errors import UVCanClosedError, UVCanConfigError, UVCanFrameError
+
+_SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+_HEADER_SIZE = wire.HEADER_SIZE
+_HEADER_UNPACK = wire.HEADER.unpack_from
+_SEQ_MASK = wire.SEQ_MASK
+_FLAG_FD = wire.FLAG_FD
+_FLAG_REMOTE = wire.FLAG_REMOTE
+_FD_MAX_LEN = wire.FD_MAX_LEN
+_FLAG_BITS = wire.FLAG_BITS
+_EPOLLIN = select.EPOLLIN
+#: One read takes up to this much of a connection's queue (about 3,600 classic frames).
+_RX_CHUNK = 65536
+
+
+@dataclass(frozen=True)
+class UVCanStats:
+    """Counters of one node since it joined (a snapshot: read ``bus.stats`` again for new values).
+
+    ``tx_dropped`` and ``rx_dropped`` are the uvcan counterparts of a vcan interface's
+    counters: a full queue drops the frame, it never makes the sender wait.
+    """
+
+    #: Frames this node put on the channel (``send``, ``send_raw``, each of ``send_many``).
+    tx_frames: int
+    #: Frames this node read, its own echoes included, before software filters.
+    rx_frames: int
+    #: Copies of this node's frames that a peer's full queue refused (summed over peers).
+    tx_dropped: int
+    #: Frames sent to this node that it never got: gaps in each sender's sequence numbers,
+    #: plus own echoes lost because this node's echo queue was full.
+    rx_dropped: int
+    #: Nodes this node sends to.
+    peers: int
+
+
+class _Incoming:
+    """One connection a frame stream arrives on, and what was left of its last read."""
+
+    __slots__ = ("sock", "recv_into", "last_seq", "partial", "is_rx")
+
+    def __init__(self, sock: socket.socket, is_rx: bool = True):
+        self.sock = sock
+        self.recv_into = sock.recv_into
+        self.last_seq = -1
+        self.partial = b""
+        #: False for the own-echo connection (python-can's is_rx=False, no gap counting).
+        self.is_rx = is_rx
+
+
+class UVCanBus(BusABC):
+    """A user-space vcan: ``can.Bus(interface="uvcan", channel="vcan0")``.
+
+    Every frame a node sends reaches every other node on the same channel (not nodes on
+    other channels); a node receives every frame sent after its constructor returned.
+
+    :param channel: channel name, 1 to 15 of ``A-Z a-z 0-9 _ - .`` (like an interface name).
+    :param can_filters: python-can filters, applied in software by :class:`can.BusABC`.
+    :param receive_own_messages: also receive this node's own frames (with ``is_rx=False``).
+    :param fd: CAN FD node (default True, as a vcan interface's default MTU is CANFD_MTU).
+        With ``fd=False`` the node refuses to send FD frames and does not receive them,
+        like a SocketCAN socket without ``CAN_RAW_FD_FRAMES``.
+    :param uvcan_dir: endpoint directory; default ``$UVCAN_DIR``, else
+        ``$XDG_RUNTIME_DIR/uvcan``, else ``/tmp/uvcan-<uid>``.
+    :param busy_poll_us: a receive that would block first polls without sleeping for up
+        to this long (like SO_BUSY_POLL): waking a sleeping process costs tens of us on
+        these machines; spinning costs a core. Default 0 (sleep at once).
+    :param kwargs: other python-can options (``bitrate``, ``data_bitrate``, ...) are
+        accepted and ignored: a virtual channel has no bit timing.
+
+    ``send(msg, timeout)`` never blocks: a peer whose queue is full loses the frame and
+    the loss is counted (``stats.tx_dropped`` here, ``stats.rx_dropped`` at that peer).
+    Fast path for a real-time loop: :meth:`send_raw`, :meth:`send_many` and
+    :meth:`recv_raw` (no :class:`can.Message` objects; ``recv_raw`` skips software filters).
+    One thread may receive while others send; two threads must not receive at once.
+    Not fork-safe: open buses after forking.
+    """
+
+    def __init__(
+        self,
+        channel: str,
+        can_filters=None,
+        receive_own_messages: bool = False,
+        fd: bool = True,
+        uvcan_dir: Optional[str | os.PathLike] = None,
+        busy_poll_us: float = 0.0,
+        **kwargs: object,
+    ):
+        self.channel = validate_channel(channel)
+        try:
+            busy = float(busy_poll_us)
+        except (TypeError, ValueError):
+            busy = -1.0
+        if not 0.0 <= busy <= 1e6:
+            raise UVCanConfigError(
+                f"busy_poll_us must be a number of microseconds from 0 to 1000000, not {busy_poll_us!r}"
+            )
+        self._busy_poll_s = busy * 1e-6
+        base, is_default = resolve_base_dir(uvcan_dir)
+        ensure_base_dir(base, is_default)
+        self.receive_own_messages = bool(receive_own_messages)
+        self._fd = bool(fd)
+        self._can_protocol = CanProtocol.CAN_FD if self._fd else CanProtocol.CAN_20
+
+        self._lock = threading.Lock()
+        self._seq = 0
+        self._tx_frames = 0
+        self._rx_frames = 0
+        self._tx_dropped = 0
+        self._rx_dropped = 0
+        # Own echoes lost: counted by senders, apart from _rx_dropped which only the
+        # receiving thread updates, so no count is lost to a thread switch.
+        self._echo_dropped = 0
+        # Outgoing connections by peer name, and the parallel lists the hot path walks.
+        self._out: dict[str, socket.socket] = {}
+        self._out_names: list[str] = []
+        self._out_sends: list = []
+        # Unsent rest of a frame the kernel took only in part, by peer name ("" = own echo).
+        self._tails: dict[str, bytes] = {}
+        self._incoming: dict[int, _Incoming] = {}
+        self._pending: collections.deque = collections.deque()
+        self._rxbuf = bytearray(_RX_CHUNK)
+        self._wake_fd = -1
+        self._wake_set = False
+        self._receiving = False
+        self._loop_r: socket.socket | None = None
+        self._loop_w: socket.socket | None = None
+        self._loop_send = None
+        self._listener: socket.socket | None = None
+        self._listen_fd = -1
+        self._epoll: select.epoll | None = None
+        self._dir: ChannelDir | None = None
+        self._gen_map = None
+        self._name = ""
+        try:
+            self._dir = ChannelDir(base, self.channel)
+            self._gen_map = self._dir.generation_map
+            self._epoll = select.epoll()
+            self._wake_fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
+            self._epoll.register(self._wake_fd, _EPOLLIN)
+            if self.receive_own_messages:
+                self._loop_r, self._loop_w = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+                self._loop_r.setblocking(False)
+                self._loop_w.setblocking(False)
+                self._loop_send = self._loop_w.send
+                self._incoming[self._loop_r.fileno()] = _Incoming(self._loop_r, is_rx=False)
+                self._epoll.register(self._loop_r.fileno(), _EPOLLIN)
+            self._name = self._dir.new_endpoint_name()
+            self._listener = self._dir.create_listener(self._name)
+            self._listen_fd = self._listener.fileno()
+            self._epoll.register(self._listen_fd, _EPOLLIN)
+            # Published and listening before the bump: a sender that sees the new
+            # generation finds this node and connects, so nothing sent after this
+            # constructor returns is missed.
+            self._dir.bump_generation()
+            self._gen_seen = b""
+            with self._lock:
+                self._rescan()
+        except BaseException:
+            self._release()
+            raise
+        self.channel_info = f"uvcan channel {self.channel!r} ({self._dir.path})"
+        super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    # -- membership ----------------------------------------------------------------------
+
+    def _rescan(self) -> None:
+        """Connect to nodes that joined, close connections to nodes that left (lock held)."""
+        directory = self._dir
+        # Read before scanning: a join during the scan changes it again and triggers
+        # another scan at the next send.
+        self._gen_seen = directory.read_generation()
+        present = set(directory.endpoint_names())
+        present.discard(self._name)
+        for name in [n for n in self._out if n not in present]:
+            self._out.pop(name).close()
+        for name in present:
+            if name not in self._out:
+                sock = directory.connect(name)
+                if sock is not None:
+                    self._out[name] = sock
+        self._rebuild_out()
+
+    def _rebuild_out(self) -> None:
+        self._out_names = list(self._out)
+        self._out_sends = [self._out[name].send for name in self._out_names]
+        for name in [n for n in self._tails if n and n not in self._out]:
+            del self._tails[name]
+
+    def _drop_peers(self, indices: list[int]) -> None:
+        """Peers whose connection broke (they died or left): close, and clean up if stale."""
+        for i in indices:
+            name = self._out_names[i]
+            self._out.pop(name).close()
+            self._tails.pop(name, None)
+            # A refused reconnect removes the stale endpoint of a killed node; a node
+            # that is still there (it only dropped this connection) gets a new one.
+            sock = self._dir.connect(name)
+            if sock is not None:
+                self._out[name] = sock
+        self._rebuild_out()
+
+    # -- sending ---------------------------------------------------------------------------
+
+    def _check_open(self, what: str) -> None:
+        if self._is_shutdown:
+            raise UVCanClosedError(f"{what} on {self.channel_info} after shutdown()")
+
+    def send(self, msg: Message, timeout: Optional[float] = None) -> None:
+        """Put ``msg`` on the channel. Never blocks (``timeout`` is accepted and unused).
+
+        :raises UVCanFrameError: for a frame no controller could send (see :mod:`.wire`).
+        :raises UVCanClosedError: after :meth:`shutdown`.
+        """
+        if self._is_shutdown:
+            self._check_open("send")
+        if msg.is_fd and not self._fd:
+            raise UVCanFrameError(
+                f"{self.channel_info} was opened with fd=False; open it with fd=True to send "
+                "CAN FD frames"
+            )
+        with self._lock:
+            seq = (self._seq + 1) & _SEQ_MASK
+            frame = wire.encode_message(msg, seq)
+            self._seq = seq
+            self._broadcast(frame, 1)
+
+    def send_raw(self, arbitration_id: int, data: bytes, flags: int = 0) -> None:
+        """Fast path: send a frame given as id, payload and ``FLAG_*`` bits.
+
+        Same delivery, checks and counting as :meth:`send`, without a :class:`can.Message`.
+        """
+        if self._is_shutdown:
+            self._check_open("send")
+        if flags & _FLAG_FD and not self._fd:
+            raise UVCanFrameError(f"{self.channel_info} was opened with fd=False")
+        with self._lock:
+            seq = (self._seq + 1) & _SEQ_MASK
+            frame = wire.encode_raw(arbitration_id, data, flags, seq)
+            self._seq = seq
+            self._broadcast(frame, 1)
+
+    def send_many(self, msgs: Iterable[Message]) -> None:
+        """Send several messages in order with one write per peer (one cycle's RPDOs, say).
+
+        All are validated before any is sent, so a bad frame sends nothing. A peer whose
+        queue is full loses the whole batch (each frame is counted).
+        """
+        if self._is_shutdown:
+            self._check_open("send")
+        msgs = list(msgs)
+        if not msgs:
+            return
+        if not self._fd and any(m.is_fd for m in msgs):
+            raise UVCanFrameError(f"{self.channel_info} was opened with fd=False")
+        with self._lock:
+            seq = self._seq
+            frames = []
+            for m in msgs:
+                seq = (seq + 1) & _SEQ_MASK
+                frames.append(wire.encode_message(m, seq))
+            self._seq = seq
+            self._broadcast(b"".join(frames), len(frames))
+
+    def _broadcast(self, frame: bytes, count: int) -> None:
+        """Write ``count`` whole frames to every peer and the own echo queue (lock held)."""
+        if self._gen_map[_GEN_SLICE] != self._gen_seen:
+            self._rescan()
+        if self._tails:
+            self._broadcast_with_tails(frame, count)
+            return
+        size = len(frame)
+        broken = None
+        i = 0
+        for send in self._out_sends:
+            try:
+                sent = send(frame, _SEND_FLAGS)
+                if sent != size:
+                    self._tails[self._out_names[i]] = frame[sent:]
+            except BlockingIOError:
+                self._tx_dropped += count
+            except OSError:
+                # EPIPE / ECONNRESET: the peer is gone.
+                if broken is None:
+                    broken = []
+                broken.append(i)
+            i += 1
+        if self._loop_send is not None:
+            self._echo(frame, count)
+        self._tx_frames += count
+        if broken is not None:
+            self._drop_peers(broken)
+
+    def _broadcast_with_tails(self, frame: bytes, count: int) -> None:
+        """The slow path: some peer still owes the rest of a partly written frame."""
+        broken = []
+        for i, name in enumerate(self._out_names):
+            result = self._write(self._out_sends[i], name, frame)
+            if result == 1:
+                self._tx_dropped += count
+            elif result == 2:
+                broken.append(i)
+        if self._loop_send is not None:
+            self._echo(frame, count)
+        self._tx_frames += count
+        if broken:
+            self._drop_peers(broken)
+
+    def _echo(self, frame: bytes, count: int) -> None:
+        result = self._write(self._loop_send, "", frame)
+        if result != 0:
+            self._echo_dropped += count
+
+    def _write(self, send, name: str, frame: bytes) -> int:
+        """Write after any owed tail: 0 written (maybe in part), 1 dropped, 2 peer gone."""
+        tails = self._tails
+        try:
+            tail = tails.get(name)
+            if tail is not None:
+                sent = send(tail, _SEND_FLAGS)
+                if sent != len(tail):
+                    tails[name] = tail[sent:]
+                    return 1
+                del tails[name]
+            sent = send(frame, _SEND_FLAGS)
+            if sent != len(frame):
+                tails[name] = frame[sent:]
+            return 0
+        except BlockingIOError:
+            return 1
+        except OSError:
+            return 2
+
+    # -- receiving -------------------------------------------------------------------------
+
+    def _next_frame(self, timeout: Optional[float]):
+        """``(arbitration_id, flags, length, data, is_rx, timestamp)`` or None after ``timeout``."""
+        pending = self._pending
+        if not pending:
+            self._fill(timeout)
+            if not pending:
+                return None
+        frame = pending.popleft()
+        if self._wake_set:
+            if not pending:
+                self._clear_wake()
+        elif pending:
+            self._set_wake()
+        return frame
+
+    def _fill(self, timeout: Optional[float]) -> None:
+        """Wait up to ``timeout`` for ready connections and read what they hold."""
+        # Tells shutdown() from another thread that this thread is using the sockets.
+        self._receiving = True
+        try:
+            if self._is_shutdown:
+                self._check_open("recv")
+            self._fill_now(timeout)
+        finally:
+            self._receiving = False
+
+    def _fill_now(self, timeout: Optional[float]) -> None:
+        try:
+            events = self._wait(timeout)
+        except (ValueError, OSError):
+            if self._is_shutdown:
+                raise UVCanClosedError(f"{self.channel_info} was shut down while receiving") from None
+            raise
+        if not events:
+            return
+        rxbuf = self._rxbuf
+        incoming_map = self._incoming
+        stamp = None
+        fds = [fd for fd, _ in events]
+        for fd in fds:
+            incoming = incoming_map.get(fd)
+            if incoming is None:
+                if fd == self._listen_fd:
+                    # A new peer may have written before we accepted: read it now too.
+                    fds.extend(self._accept())
+                continue
+            try:
+                n = incoming.recv_into(rxbuf)
+            except BlockingIOError:
+                continue
+            except OSError:
+                n = 0
+            if n == 0:
+                self._close_incoming(fd)
+                continue
+            if stamp is None:
+                stamp = time.time()
+            self._parse(incoming, rxbuf, n, stamp)
+
+    def _wait(self, timeout: Optional[float]) -> list:
+        """epoll events within ``timeout`` (spinning first for up to ``busy_poll_us``)."""
+        poll = self._epoll.poll
+        if timeout is not None and timeout <= 0.0:
+            return poll(0)
+        if not self._busy_poll_s:
+            return poll(-1 if timeout is None else timeout)
+        events = poll(0)
+        if events:
+            return events
+        start = now = time.monotonic()
+        spin = self._busy_poll_s if timeout is None else min(self._busy_poll_s, timeout)
+        while now - start < spin:
+            events = poll(0)
+            if events:
+                return events
+            now = time.monotonic()
+        return poll(-1 if timeout is None else max(0.0, timeout - (now - start)))
+
+    def _parse(self, incoming: _Incoming, buf, n: int, stamp: float) -> None:
+        """Queue the whole frames in ``buf[:n]``; keep an incomplete last one for later."""
+        if incoming.partial:
+            buf = bytearray(incoming.partial) + buf[:n]
+            n = len(buf)
+            incoming.partial = b""
+        append = self._pending.append
+        is_rx = incoming.is_rx
+        last = incoming.last_seq
+        dropped = 0
+        frames = 0
+        off = 0
+        while n - off >= _HEADER_SIZE:
+            seq, arbitration_id, flags, length = _HEADER_UNPACK(buf, off)
+            if length > _FD_MAX_LEN:
+                # Not a uvcan frame stream (corruption, or a foreign writer): cut it off.
+                self._close_incoming(incoming.sock.fileno())
+                return
+            end = off + _HEADER_SIZE if flags & _FLAG_REMOTE else off + _HEADER_SIZE + length
+            if end > n:
+                break
+            if last >= 0:
+                gap = (seq - last - 1) & _SEQ_MASK
+                if gap:
+                    dropped += gap
+            last = seq
+            append((arbitration_id, flags, length, buf[off + _HEADER_SIZE : end], is_rx, stamp))
+            frames += 1
+            off = end
+        if off < n:
+            incoming.partial = bytes(buf[off:n])
+        if is_rx:
+            incoming.last_seq = last
+            self._rx_dropped += dropped
+        self._rx_frames += frames
+
+    def _set_wake(self) -> None:
+        os.eventfd_write(self._wake_fd, 1)
+        self._wake_set = True
+
+    def _clear_wake(self) -> None:
+        try:
+            os.eventfd_read(self._wake_fd)
+        except BlockingIOError:
+            pass
+        self._wake_set = False
+
+    def _recv_internal(self, timeout: Optional[float]):
+        if self._is_shutdown:
+            self._check_open("recv")
+        while True:
+            frame = self._next_frame(timeout)
+            if frame is None:
+                return None, False
+            arbitration_id, flags, length, data, is_rx, stamp = frame
+            if flags & _FLAG_FD and not self._fd:
+                # A classic-only node does not see FD frames; look for another one.
+                if timeout is not None:
+                    timeout = 0.0
+                continue
+            return _build_message(stamp, arbitration_id, flags, length, data, self.channel, is_rx), False
+
+    def recv_raw(self, timeout: Optional[float] = 0.0):
+        """Fast path: ``(arbitration_id, flags, data)`` of the next frame, or None.
+
+        Polls without waiting by default. ``data`` is a bytearray; ``flags`` has the
+        ``FLAG_*`` bits. Skips :class:`can.Message` and software filters; counting and
+        drop accounting are as for :meth:`recv`. A remote frame's ``data`` is empty.
+        """
+        if self._is_shutdown:
+            self._check_open("recv")
+        deadline = None if not timeout else time.monotonic() + timeout
+        while True:
+            frame = self._next_frame(timeout)
+            if frame is not None:
+                flags = frame[1]
+                if not (flags & _FLAG_FD and not self._fd):
+                    return frame[0], flags, frame[3]
+            elif timeout is not None and timeout <= 0.0:
+                return None
+            if deadline is not None:
+                timeout = deadline - time.monotonic()
+                if timeout <= 0.0:
+                    return None
+
+    def _accept(self) -> list[int]:
+        """Accept every pending connection; return their fds."""
+        accepted = []
+        while True:
+            try:
+                conn, _ = self._listener.accept()
+            except BlockingIOError:
+                return accepted
+            except OSError as exc:
+                if exc.errno in (errno.ECONNABORTED, errno.EINTR):
+                    continue
+                return accepted
+            conn.setblocking(False)
+            fd = conn.fileno()
+            self._incoming[fd] = _Incoming(conn)
+            self._epoll.register(fd, _EPOLLIN)
+            accepted.append(fd)
+
+    def _close_incoming(self, fd: int) -> None:
+        incoming = self._incoming.pop(fd, None)
+        if incoming is not None:
+            try:
+                self._epoll.unregister(fd)
+            except OSError:
+                pass
+            incoming.sock.close()
+
+    # -- python-can plumbing --------------------------------------------------------------
+
+    def fileno(self) -> int:
+        """An fd that is readable while a frame (or a joining peer) waits: the epoll set."""
+        if self._epoll is None or self._epoll.closed:
+            raise UVCanClosedError(f"fileno() on {self.channel_info} after shutdown()")
+        return self._epoll.fileno()
+
+    @property
+    def stats(self) -> UVCanStats:
+        """Counters of this node (see :class:`UVCanStats`)."""
+        if not self._is_shutdown:
+            with self._lock:
+                if self._gen_map[_GEN_SLICE] != self._gen_seen:
+                    self._rescan()
+        return UVCanStats(
+            tx_frames=self._tx_frames,
+            rx_frames=self._rx_frames,
+            tx_dropped=self._tx_dropped,
+            rx_dropped=self._rx_dropped + self._echo_dropped,
+            peers=len(self._out_sends),
+        )
+
+    def tx_backlog(self) -> dict[str, int]:
+        """Per peer endpoint name: kernel memory (bytes) of frames written but not yet read.
+
+        0 everywhere means every peer has read all this node sent; a growing value marks a
+        slow or stopped peer before it starts dropping.
+        """
+        self._check_open("tx_backlog()")
+        out = {}
+        with self._lock:
+            if self._gen_map[_GEN_SLICE] != self._gen_seen:
+                self._rescan()
+            for name, sock in self._out.items():
+                raw = fcntl.ioctl(sock.fileno(), termios.TIOCOUTQ, b"\0\0\0\0")
+                out[name] = int.from_bytes(raw, sys.byteorder, signed=True)
+        return out
+
+    @property
+    def endpoint_path(self) -> Path:
+        """The file of this node's listening socket."""
+        return self._dir.path / self._name
+
+    def shutdown(self) -> None:
+        """Leave the channel and release every socket, file and mapping (idempotent)."""
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        self._release()
+
+    def _release(self) -> None:
+        with self._lock:
+            if self._dir is not None and self._name:
+                self._dir.unlink(self._name)
+                try:
+                    self._dir.bump_generation()
+                except (OSError, ValueError):
+                    pass
+            if self._receiving and self._wake_fd >= 0:
+                # A thread blocked in recv() wakes up, sees the bus closed and raises;
+                # wait for it to let go of the sockets before closing them.
+                os.eventfd_write(self._wake_fd, 1)
+                deadline = time.monotonic() + 2.0
+                while self._receiving and time.monotonic() < deadline:
+                    time.sleep(0.0005)
+            socks = [self._listener, self._loop_r, self._loop_w, *self._out.values()]
+            socks += [inc.sock for inc in self._incoming.values()]
+            for sock in socks:
+                if sock is not None:
+                    sock.close()
+            self._out.clear()
+            self._incoming.clear()
+            self._tails.clear()
+            self._pending.clear()
+            self._out_sends = []
+            self._out_names = []
+            self._listener = self._loop_r = self._loop_w = None
+            self._loop_send = None
+            if self._wake_fd >= 0:
+                os.close(self._wake_fd)
+                self._wake_fd = -1
+            if self._epoll is not None:
+                self._epoll.close()
+            if self._dir is not None:
+                self._gen_map = None
+                self._dir.close()
+                self._dir = None
+
+    @staticmethod
+    def _detect_available_configs():
+        """The channels that exist in the endpoint directory ($UVCAN_DIR or the default)."""
+        base, _ = resolve_base_dir(None)
+        return [{"interface": "uvcan", "channel": name} for name in list_channels(base)]
+
+
+if wire.FAST_MESSAGE:
+    _new_message = Message.__new__
+
+    def _build_message(timestamp, arbitration_id, flags, length, data, channel, is_rx):
+        extended, remote, error, fd, brs, esi = _FLAG_BITS[flags]
+        msg = _new_message(Message)
+        msg.timestamp = timestamp
+        msg.arbitration_id = arbitration_id
+        msg.is_extended_id = extended
+        msg.is_remote_frame = remote
+        msg.is_error_frame = error
+        msg.channel = channel
+        msg.dlc = length
+        msg.data = data
+        msg.is_fd = fd
+        msg.is_rx = is_rx
+        msg.bitrate_switch = brs
+        msg.error_state_indicator = esi
+        return msg
+
+else:  # pragma: no cover - only with a python-can whose Message grew new attributes
+
+    def _build_message(timestamp, arbitration_id, flags, length, data, channel, is_rx):
+        extended, remote, error, fd, brs, esi = _FLAG_BITS[flags]
+        return Message(
+            timestamp=timestamp,
+            arbitration_id=arbitration_id,
+            is_extended_id=extended,
+            is_remote_frame=remote,
+            is_error_frame=error,
+            channel=channel,
+            dlc=length,
+            data=None if remote else data,
+            is_fd=fd,
+            is_rx=is_rx,
+            bitrate_switch=brs,
+            error_state_indicator=esi,
+        )

@@ -1,0 +1,71 @@
+"""Shared pytest fixtures for tests that need a CAN bus.
+
+``uvcan_dir`` -> pathlib.Path
+    A fresh, empty uvcan endpoint directory under the test's ``tmp_path``, exported as
+    ``$UVCAN_DIR`` for the test's duration, so every ``can.Bus(interface="uvcan", ...)``
+    of the test, and every subprocess it starts (they inherit the environment), use it
+    and nothing leaks between tests or into the user's real channels.
+
+``uvcan_channel`` -> str
+    A channel name nobody else uses (e.g. ``"t3f9a0c21"``), in ``uvcan_dir``::
+
+        def test_something(uvcan_channel):
+            with can.Bus(interface="uvcan", channel=uvcan_channel) as a, \\
+                 can.Bus(interface="uvcan", channel=uvcan_channel) as b:
+                a.send(can.Message(arbitration_id=0x80, is_extended_id=False))
+                assert b.recv(timeout=2.0).arbitration_id == 0x80
+
+``can_transport`` -> (interface, channel)
+    Parametrized: ``("uvcan", <fresh uvcan_channel>)`` always, and ``("socketcan",
+    "vcan0")`` when this machine has a SocketCAN vcan interface (``/sys/class/net/vcan0``);
+    without one that case is skipped with the reason "no SocketCAN vcan interface on this
+    machine". A test written against it runs on every transport the machine has::
+
+        def test_sync_reaches_drives(can_transport):
+            interface, channel = can_transport
+            with can.Bus(interface=interface, channel=channel) as bus:
+                ...
+
+    The socketcan case shares vcan0 with whatever else uses it, so such tests must
+    tolerate foreign frames (filter on the ids they send).
+"""
+
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+
+import pytest
+
+VCAN_SYSFS = Path("/sys/class/net/vcan0")
+NO_VCAN_REASON = "no SocketCAN vcan interface on this machine"
+
+
+@pytest.fixture
+def uvcan_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A private uvcan endpoint directory, set as $UVCAN_DIR for this test."""
+    directory = tmp_path / "uvcan"
+    directory.mkdir()
+    monkeypatch.setenv("UVCAN_DIR", str(directory))
+    return directory
+
+
+@pytest.fixture
+def uvcan_channel(uvcan_dir: Path) -> str:
+    """A fresh uvcan channel name, unique to this test, in the test's ``uvcan_dir``."""
+    return "t" + uuid.uuid4().hex[:8]
+
+
+@pytest.fixture(
+    params=[
+        pytest.param("uvcan", id="uvcan"),
+        pytest.param("socketcan", id="socketcan-vcan0", marks=pytest.mark.vcan),
+    ]
+)
+def can_transport(request: pytest.FixtureRequest) -> tuple[str, str]:
+    """(interface, channel) of every CAN transport this machine offers; see module docstring."""
+    if request.param == "socketcan":
+        if not VCAN_SYSFS.exists():
+            pytest.skip(NO_VCAN_REASON)
+        return ("socketcan", "vcan0")
+    return ("uvcan", request.getfixturevalue("uvcan_channel"))
