@@ -1,0 +1,280 @@
+"""The master (driver) against the emulated drives, lock-step, with the bench plant.
+
+The emulator runs in a thread on python-can's in-process ``virtual`` bus; the master
+owns its own bus object on the same channel; ``rig.foreign`` is a third bus for frames
+neither side sent (bad traffic, NMT from another tool).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from drivers.cia402 import DriveFault, FeedbackTimeout, HeartbeatLost, NmtStateChanged, SdoAbort, SdoTimeout
+from drivers.cia402.errors import ConfigurationMismatch
+from drivers.cia402.master import Cia402Master, NodesMissing
+from drivers.cia402.nmt import NmtState
+from drivers.cia402.setup import DriveSetup
+from drivers.cia402.statemachine import State, decode_state
+from plant_emulator.drive.bench_plant import BenchPlant
+from plant_emulator.emulator import Emulator
+
+CPR = 1_280_000
+
+
+class Rig:
+    def __init__(self, setup: DriveSetup | None = None, node_ids=(1, 2, 3, 4), **master_kw):
+        channel = "ms" + uuid.uuid4().hex[:8]
+        self.master_bus = can.Bus(interface="virtual", channel=channel)
+        self.emu_bus = can.Bus(interface="virtual", channel=channel)
+        self.foreign = can.Bus(interface="virtual", channel=channel)
+        self.plant = BenchPlant()
+        self.emulator = Emulator(self.emu_bus, self.plant)
+        kw = dict(feedback_timeout_s=2.0, heartbeat_timeout_factor=10.0, sdo_timeout_s=1.0)
+        kw.update(master_kw)
+        self.master = Cia402Master(self.master_bus, node_ids, setup=setup, **kw)
+        self.thread = threading.Thread(target=self.emulator.run, daemon=True)
+        self.thread.start()
+
+    def bring_up(self):
+        m = self.master
+        found = m.discover(2.0)
+        m.configure()
+        m.start()
+        m.enable()
+        return found
+
+    def close(self):
+        self.emulator.request_stop()
+        self.thread.join(5)
+        assert not self.thread.is_alive()
+        for b in (self.master_bus, self.emu_bus, self.foreign):
+            b.shutdown()
+
+
+@pytest.fixture
+def rig():
+    r = Rig()
+    yield r
+    r.close()
+
+
+def test_discovery_configuration_enable_cycles_disable(rig):
+    m = rig.master
+    found = rig.bring_up()
+    assert sorted(found) == [1, 2, 3, 4] and all(f.heard == "boot-up" for f in found.values())
+    assert all(decode_state(int(s)) is State.OPERATION_ENABLED for s in m.statusword)
+    assert m.nmt_state == [NmtState.OPERATIONAL] * 4
+    # An independent copy of the plant, fed the same torques one SYNC later (DESIGN 4).
+    shadow = BenchPlant()
+    shadow.q[:], shadow.qd[:], shadow.torque[:] = rig.plant.q, rig.plant.qd, rig.plant.torque
+    previous = np.zeros(4, np.int64)
+    enabled = np.ones(4, bool)
+    for k in range(300):
+        m.read()
+        fb = shadow.sync(previous, enabled)
+        assert np.array_equal(m.position_counts, fb.position_counts)
+        assert np.array_equal(m.velocity_counts_per_s, fb.velocity_counts_per_s)
+        tau = np.array([2_000_000, -1_000_000, 500_000, 0], np.int64) * (1 if k < 150 else -1)
+        m.write(tau)
+        previous = tau
+    assert m.position_counts[0] > 0 > m.position_counts[1]
+    m.disable()
+    assert all(decode_state(int(s)) is State.READY_TO_SWITCH_ON for s in m.statusword)
+    m.stop()
+    assert m.nmt_state == [NmtState.PRE_OPERATIONAL] * 4
+    report = rig.emulator.report()
+    assert all(not n.faults for n in report.nodes) and report.bad_traffic_total() == 0
+    assert all(n.mode_display == 10 for n in report.nodes)
+    assert m.counters.stale_feedback == 0 and m.counters.unknown_id == 0
+
+
+def test_write_nm_converts_with_the_units_module(rig):
+    m = rig.master
+    rig.bring_up()
+    m.read()
+    m.write_nm(np.array([1.25, -0.5, 0.0, 127.0]))
+    assert list(m.torque_unm) == [1_250_000, -500_000, 0, 127_000_000]
+    m.read()
+    assert list(rig.plant.torque) == [1.25, -0.5, 0.0, 127.0]
+
+
+def test_rpdo_watchdog_fault_reaches_the_master_as_drive_fault(rig):
+    m = rig.master
+    rig.bring_up()
+    with pytest.raises(DriveFault) as e:
+        for _ in range(20):
+            m.read()  # SYNC without RPDO
+    assert e.value.emcy_code == 0x8250 and e.value.register & 0x10
+    assert "RPDO timeout" in str(e.value)
+    assert not m.enabled
+    m.fault_reset()
+    assert all(decode_state(int(s)) is State.SWITCH_ON_DISABLED for s in m.statusword)
+    m.enable()
+    for _ in range(20):
+        m.cycle()
+    assert m.enabled
+
+
+def test_sync_watchdog_fault():
+    r = Rig(setup=DriveSetup(lockstep_sync_timeout_ms=200))
+    try:
+        m = r.master
+        r.bring_up()
+        m.cycle()
+        m.write()
+        m.pump(0.5)  # no SYNC for 500 ms
+        with pytest.raises(DriveFault) as e:
+            m.read()
+        assert e.value.emcy_code == 0x8700
+        assert {f.emcy_code for n in r.emulator.report().nodes for f in n.faults} == {0x8700}
+    finally:
+        r.close()
+
+
+def test_overspeed_fault(rig):
+    m = rig.master
+    rig.bring_up()
+    m.cycle()
+    rig.plant.qd[2] = 600 / 60 * 2 * math.pi  # 600 rpm on joint 3 (the emulator is waiting for SYNC)
+    with pytest.raises(DriveFault) as e:
+        m.cycle()
+    assert (e.value.node, e.value.emcy_code) == (3, 0x8400)
+
+
+def test_drive_fault_emcy_becomes_drive_fault(rig):
+    m = rig.master
+    rig.bring_up()
+    m.cycle()
+    m.sdo_write(2, 0x2F00, 0, 0x9000)  # the drive's fault injection object
+    with pytest.raises(DriveFault) as e:
+        m.cycle()
+        m.cycle()
+    assert (e.value.node, e.value.emcy_code) == (2, 0x9000)
+    assert m.last_emcy[1].code == 0x9000
+    with pytest.raises(DriveFault):
+        m.enable()  # still in FAULT: the caller must reset first
+    m.fault_reset()
+    m.enable()
+    assert m.enabled
+
+
+def test_heartbeat_lost():
+    r = Rig(heartbeat_timeout_factor=3.0)
+    try:
+        m = r.master
+        r.bring_up()
+        m.sdo_write(4, 0x1017, 0, 0)  # node 4 stops its heartbeat
+        with pytest.raises(HeartbeatLost) as e:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 3.0:
+                m.cycle()
+        assert e.value.node == 4
+    finally:
+        r.close()
+
+
+def test_feedback_timeout_when_the_drives_are_gone():
+    r = Rig(feedback_timeout_s=0.2)
+    try:
+        m = r.master
+        r.bring_up()
+        m.cycle()
+        r.emulator.request_stop()
+        r.thread.join(5)
+        with pytest.raises(FeedbackTimeout) as e:
+            m.cycle()
+        assert e.value.missing_nodes == [1, 2, 3, 4]
+    finally:
+        r.close()
+
+
+def test_node_reset_by_someone_else_is_reported(rig):
+    m = rig.master
+    rig.bring_up()
+    m.cycle()
+    rig.foreign.send(can.Message(arbitration_id=0, data=[0x81, 3], is_extended_id=False))
+    with pytest.raises((NmtStateChanged, FeedbackTimeout)) as e:
+        for _ in range(5):
+            m.cycle()
+    assert isinstance(e.value, NmtStateChanged) and e.value.node == 3
+
+
+def test_sdo_abort_and_timeout_carry_their_codes(rig):
+    m = rig.master
+    m.discover(2.0)
+    with pytest.raises(SdoAbort) as e:
+        m.sdo_write(1, 0x1000, 0, 5)
+    assert (e.value.node, e.value.index, e.value.subindex, e.value.code) == (1, 0x1000, 0, 0x06010002)
+    assert e.value.meaning == "attempt to write a read-only object"
+    with pytest.raises(SdoAbort) as e:
+        m.sdo_write(1, 0x6060, 0, 4)
+    assert e.value.code == 0x06090030
+    assert m.sdo_read(2, 0x1008) == "EDCAL emulated CiA 402 servo drive"  # segmented, lean client
+    with pytest.raises(SdoTimeout) as e:
+        m.sdo_read(9, 0x1000)  # nobody there
+    assert e.value.code == 0x05040000 and e.value.node == 9
+
+
+def test_missing_node_and_enabled_drive_refuse_configuration():
+    r = Rig(node_ids=(1, 2, 3, 4, 5), sdo_timeout_s=0.2)
+    try:
+        with pytest.raises(NodesMissing, match=r"\[5\]"):
+            r.master.discover(0.5)
+    finally:
+        r.close()
+    r = Rig()
+    try:
+        r.master.discover(2.0)
+        for cw in (6, 7, 15):
+            r.master.sdo_write(2, 0x6040, 0, cw)
+        with pytest.raises(ConfigurationMismatch, match="drive 2 is OPERATION_ENABLED"):
+            r.master.configure()
+    finally:
+        r.close()
+
+
+def test_bad_traffic_never_takes_either_side_down(rig):
+    m = rig.master
+    rig.bring_up()
+    f = rig.foreign
+    garbage = [
+        can.Message(arbitration_id=0x281, data=b"\x01\x02", is_extended_id=False),  # TPDO2 too short
+        can.Message(arbitration_id=0x7EE, data=b"\xff" * 8, is_extended_id=False),  # unknown id
+        can.Message(arbitration_id=0x1ABCDEF, data=b"\0", is_extended_id=True),  # extended id
+        can.Message(arbitration_id=0x602, data=b"\x40\x00", is_extended_id=False),  # short SDO
+        can.Message(arbitration_id=0x603, data=b"\xe0" + bytes(7), is_extended_id=False),  # bad ccs
+        can.Message(arbitration_id=0x204, data=b"\x0f", is_extended_id=False),  # RPDO too short
+        can.Message(arbitration_id=0x080, data=b"\x01", is_extended_id=False),  # SYNC with data
+        can.Message(arbitration_id=0x000, data=b"\x01", is_extended_id=False),  # NMT too short
+        can.Message(arbitration_id=0x601, is_remote_frame=True, is_extended_id=False),  # RTR
+        can.Message(arbitration_id=0x181, is_remote_frame=True, is_extended_id=False),  # RTR for TPDO1
+        can.Message(is_error_frame=True),
+    ]
+    for k in range(4 * len(garbage)):
+        if k % 4 == 0:
+            f.send(garbage[(k // 4) % len(garbage)])
+        m.cycle(np.zeros(4, np.int64))
+    for msg in garbage:
+        f.send(msg)
+    for _ in range(20):
+        m.cycle()
+    assert m.enabled and all(decode_state(int(s)) is State.OPERATION_ENABLED for s in m.statusword)
+    c = m.counters
+    assert c.wrong_length >= 2 and c.unknown_id >= 2 and c.error_frames >= 2 and c.remote_frames >= 2
+    rep = rig.emulator.report()
+    assert rep.unknown_id >= 2 and rep.extended_id >= 2 and rep.error_frames >= 2
+    by_node = {n.node_id: n.traffic for n in rep.nodes}
+    assert by_node[2].sdo_malformed >= 2 and by_node[3].sdo_malformed >= 2 and by_node[3].sdo_aborts_sent >= 2
+    assert by_node[4].rpdo_wrong_length >= 2
+    assert all(t.sync_wrong_length >= 2 and t.nmt_wrong_length >= 2 for t in by_node.values())
+    assert by_node[1].rtr >= 4
+    assert all(not n.faults for n in rep.nodes)
+    text = rep.format_text()
+    assert "wrong length" in text and "unknown id" in text
