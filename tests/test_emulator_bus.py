@@ -1,0 +1,292 @@
+"""The emulator's bus orchestration, and emulator + driver in separate processes.
+
+The process tests run over every transport of ``can_transport`` (uvcan always,
+SocketCAN vcan0 where the kernel has it); the emulator is ``edcal emulate`` in its own
+process, stopped by the test through its handle.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+
+import can
+import canopen
+import numpy as np
+import pytest
+
+from drivers.cia402.master import Cia402Master
+from drivers.cia402.od import default_eds_path
+from drivers.cia402.statemachine import State, decode_state
+from plant_emulator.emulator import Emulator
+
+# --------------------------------------------------------------------------- in-process orchestration
+
+
+@dataclass
+class Feedback:
+    position_counts: np.ndarray
+    velocity_counts_per_s: np.ndarray
+    torque_actual_nm: np.ndarray
+    torque_limited: np.ndarray
+
+
+class RecordingPlant:
+    """Test double: records what the emulator hands it and returns a scripted feedback."""
+
+    cycle_period_s = 1e-4
+
+    def __init__(self):
+        self.calls: list[tuple[list[int], list[bool]]] = []
+        self.time_s = 0.0
+
+    def sync(self, target_torque_unm, enabled):
+        assert target_torque_unm.dtype == np.int64 and enabled.dtype == bool
+        self.calls.append((list(target_torque_unm), list(enabled)))
+        self.time_s += self.cycle_period_s
+        k = len(self.calls)
+        return Feedback(np.array([k, 10 * k, -k, 0], np.int64), np.array([1, 2, 3, 4], np.int64),
+                        np.zeros(4), np.array([False, False, True, False]))
+
+
+class Wire:
+    """A virtual bus pair: the emulator on one end, the test on the other."""
+
+    def __init__(self):
+        channel = "eb" + uuid.uuid4().hex[:8]
+        self.emu_bus = can.Bus(interface="virtual", channel=channel)
+        self.bus = can.Bus(interface="virtual", channel=channel)
+
+    def send(self, cob_id, data=b""):
+        self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+
+    def drain(self, emulator: Emulator) -> list[can.Message]:
+        while (msg := self.emu_bus.recv(0)) is not None:
+            emulator.handle(msg)
+        out = []
+        while (msg := self.bus.recv(0.01)) is not None:
+            out.append(msg)
+        return out
+
+    def close(self):
+        self.emu_bus.shutdown()
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def wire():
+    w = Wire()
+    yield w
+    w.close()
+
+
+def _sdo_write(wire, emulator, node, index, sub, payload):
+    from drivers.cia402 import sdo
+
+    wire.send(0x600 + node, sdo.initiate_download_expedited(index, sub, payload))
+    replies = [m for m in wire.drain(emulator) if m.arbitration_id == 0x580 + node]
+    assert replies and replies[0].data[0] == 0x60, replies
+
+
+def test_sync_runs_command_plant_feedback_in_order(wire):
+    plant = RecordingPlant()
+    emu = Emulator(wire.emu_bus, plant)
+    emu.start()
+    boot = wire.drain(emu)
+    assert sorted(m.arbitration_id for m in boot) == [0x701, 0x702, 0x703, 0x704]
+    for node in (1, 2, 3, 4):
+        _sdo_write(wire, emu, node, 0x6060, 0, b"\x0a")
+    wire.send(0x000, b"\x01\x00")  # start all
+    for node in (2, 3):
+        for cw in (6, 7, 15):
+            _sdo_write(wire, emu, node, 0x6040, 0, bytes((cw, 0)))
+    wire.drain(emu)
+    wire.send(0x203, (0x0F).to_bytes(2, "little") + (7_000_000).to_bytes(4, "little", signed=True))
+    wire.drain(emu)
+    assert plant.calls == []  # the RPDO waits for the SYNC
+    wire.send(0x080)
+    frames = wire.drain(emu)
+    assert plant.calls == [([0, 0, 7_000_000, 0], [False, True, True, False])]
+    tpdo2 = {m.arbitration_id: m.data for m in frames if 0x281 <= m.arbitration_id <= 0x284}
+    assert sorted(tpdo2) == [0x281, 0x282, 0x283, 0x284]
+    assert int.from_bytes(tpdo2[0x282][0:4], "little", signed=True) == 10
+    assert int.from_bytes(tpdo2[0x283][0:4], "little", signed=True) == -1
+    status3 = [m.data for m in frames if m.arbitration_id == 0x183]
+    assert status3 and int.from_bytes(status3[-1], "little") & (1 << 11)  # internal limit active
+    # Joints whose drive is not enabled get no torque, whatever their RPDO says.
+    wire.send(0x201, (0x0F).to_bytes(2, "little") + (9).to_bytes(4, "little"))
+    wire.send(0x080)
+    wire.drain(emu)
+    assert plant.calls[-1] == ([0, 0, 7_000_000, 0], [False, True, True, False])
+    report = emu.report()
+    assert report.syncs == 2 and report.plant_time_s == pytest.approx(2e-4)
+    assert [n.syncs for n in report.nodes] == [2, 2, 2, 2]
+
+
+def test_nmt_routing_and_unknown_frames_are_counted(wire):
+    emu = Emulator(wire.emu_bus, RecordingPlant())
+    emu.start()
+    wire.drain(emu)
+    wire.send(0x000, b"\x01\x02")  # start node 2 only
+    wire.send(0x123, b"\x00")
+    wire.send(0x605, bytes(8))  # SDO to a node that is not emulated
+    wire.bus.send(can.Message(arbitration_id=0x18FF0001, data=b"\0", is_extended_id=True))
+    wire.drain(emu)
+    assert [n.nmt_state for n in emu.nodes] == [0x7F, 0x05, 0x7F, 0x7F]
+    r = emu.report()
+    assert (r.unknown_id, r.extended_id) == (2, 1)
+    d = r.to_dict()
+    assert d["nodes"][1]["nmt_state"] == "OPERATIONAL" and d["unknown_id"] == 2
+    json.dumps(d)  # the end report is JSON-ready
+
+
+def test_cycle_period_mismatch_is_reported(wire):
+    emu = Emulator(wire.emu_bus, RecordingPlant())
+    emu.start()
+    for node in (1, 2, 3, 4):
+        _sdo_write(wire, emu, node, 0x1006, 0, (250).to_bytes(4, "little"))
+    wire.send(0x080)
+    wire.drain(emu)
+    assert any("250 us" in w for w in emu.report().warnings)
+
+
+def test_run_stops_on_request_and_on_sync_count(wire):
+    emu = Emulator(wire.emu_bus, RecordingPlant())
+    for _ in range(3):
+        wire.send(0x080)
+    report = emu.run(max_syncs=3, duration_s=10.0)
+    assert report.syncs == 3 and "3 SYNC" in report.stop_reason
+
+
+def test_real_time_mode_is_refused_explicitly(wire):
+    with pytest.raises(NotImplementedError, match="lock-step"):
+        Emulator(wire.emu_bus, RecordingPlant(), lockstep=False)
+
+
+# --------------------------------------------------------------------------- separate processes
+
+
+@pytest.fixture
+def emulator_process(can_transport, tmp_path):
+    """``edcal emulate`` (bench plant) in its own process; yields (interface, channel, proc, report path)."""
+    interface, channel = can_transport
+    report = tmp_path / "report.json"
+    started: list[subprocess.Popen] = []
+
+    def start():
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "edcal", "emulate", "--interface", interface, "--channel", channel,
+             "--lockstep", "--plant", "bench", "--quiet", "--json", str(report)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        started.append(proc)
+        return proc
+
+    yield interface, channel, start, report
+    for proc in started:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=10)
+
+
+def _stop(proc: subprocess.Popen) -> str:
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    return out
+
+
+def test_master_and_emulator_in_separate_processes(emulator_process):
+    interface, channel, start, report_path = emulator_process
+    with can.Bus(interface=interface, channel=channel) as bus:
+        master = Cia402Master(bus, feedback_timeout_s=2.0, heartbeat_timeout_factor=10.0, sdo_timeout_s=2.0)
+        proc = start()
+        found = master.discover(20.0)
+        assert sorted(found) == [1, 2, 3, 4]
+        master.configure()
+        master.start()
+        master.enable()
+        tau = np.array([1_000_000, -1_000_000, 250_000, 0], np.int64)
+        for _ in range(200):
+            master.read()
+            master.write(tau)
+        moved = master.position_counts.copy()
+        master.disable()
+        master.stop()
+        syncs = master.sync_count
+        out = _stop(proc)
+    assert moved[0] > 0 > moved[1] and moved[3] == 0
+    report = json.loads(report_path.read_text())
+    assert report["stop_reason"] == "SIGTERM"
+    assert report["syncs"] == syncs
+    assert all(not n["faults"] for n in report["nodes"])
+    assert all(n["cia402_state"] == "READY_TO_SWITCH_ON" for n in report["nodes"])
+    assert "emulator stopped (SIGTERM)" in out
+
+
+def test_canopen_library_and_edcal_scan_against_the_emulator_process(emulator_process):
+    interface, channel, start, report_path = emulator_process
+    network = canopen.Network()
+    network.NOTIFIER_CYCLE = 0.05
+    network.connect(interface=interface, channel=channel)
+    try:
+        nodes = {i: network.add_node(i, str(default_eds_path())) for i in (1, 2, 3, 4)}
+        states: dict[int, list[int]] = {i: [] for i in nodes}
+        for i, n in nodes.items():
+            n.nmt.add_heartbeat_callback(lambda s, i=i: states[i].append(s))
+        proc = start()
+        deadline = time.monotonic() + 20
+        while not all(len(s) >= 2 for s in states.values()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert all(s[:2] == [0x00, 0x7F] for s in states.values()), states
+        assert nodes[2].sdo[0x1000].raw == 0x00020192
+        assert nodes[2].sdo[0x1008].raw.startswith("EDCAL")
+    finally:
+        network.disconnect()
+    scan = subprocess.run([sys.executable, "-m", "edcal", "scan", "--interface", interface, "--channel", channel,
+                           "--json", "--timeout", "0.5", "--sdo-timeout", "2"],
+                          capture_output=True, text=True, timeout=60)
+    assert scan.returncode == 1, scan.stderr  # mode 0 until the driver configures it
+    result = json.loads(scan.stdout)
+    assert [n["node_id"] for n in result["nodes"]] == [1, 2, 3, 4]
+    assert all(n["answered"] and n["device_type"] == 0x00020192 for n in result["nodes"])
+    assert all(any("0x6060" in m for m in n["mismatches"]) for n in result["nodes"])
+    with can.Bus(interface=interface, channel=channel) as bus:
+        master = Cia402Master(bus, sdo_timeout_s=2.0)
+        master.discover(5.0)
+        master.configure()
+    scan = subprocess.run([sys.executable, "-m", "edcal", "scan", "--interface", interface, "--channel", channel,
+                           "--json", "--timeout", "0.5", "--sdo-timeout", "2"],
+                          capture_output=True, text=True, timeout=60)
+    assert scan.returncode == 0, scan.stdout
+    assert json.loads(scan.stdout)["all_match"] is True
+    _stop(proc)
+
+
+def test_bad_traffic_across_processes_is_counted_in_the_end_report(emulator_process):
+    interface, channel, start, report_path = emulator_process
+    with can.Bus(interface=interface, channel=channel) as bus:
+        master = Cia402Master(bus, feedback_timeout_s=2.0, heartbeat_timeout_factor=10.0, sdo_timeout_s=2.0)
+        proc = start()
+        master.discover(20.0)
+        master.configure()
+        master.start()
+        master.enable()
+        for k in range(60):
+            if k % 10 == 0:
+                bus.send(can.Message(arbitration_id=0x202, data=b"\x0f", is_extended_id=False))
+                bus.send(can.Message(arbitration_id=0x601, data=b"\x40", is_extended_id=False))
+                bus.send(can.Message(arbitration_id=0x555, data=b"", is_extended_id=False))
+            master.cycle()
+        assert all(decode_state(int(s)) is State.OPERATION_ENABLED for s in master.statusword)
+        master.disable()
+        _stop(proc)
+    report = json.loads(report_path.read_text())
+    nodes = {n["node_id"]: n for n in report["nodes"]}
+    assert nodes[2]["traffic"]["rpdo_wrong_length"] == 6
+    assert nodes[1]["traffic"]["sdo_malformed"] == 6
+    assert report["unknown_id"] >= 6
