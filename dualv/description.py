@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from dualv import kinematics as kin
-from dualv.errors import ConfigError
+from dualv.errors import ConfigError, KinematicsError
 from dualv.tomlconfig import check, format_problems, get_table, kind_text, suggest, unit_text, unwrap, load_toml
 
 DEFAULT_DESCRIPTION = "dualv_default.toml"
@@ -326,7 +326,7 @@ def description_from_dict(data: dict[str, Any], origin: str = "<dict>") -> Robot
 
     try:
         check_pose(desc, desc.home_pose, what="geometry.home_pose")
-    except ConfigError as exc:
+    except KinematicsError as exc:
         raise ConfigError(format_problems(f"robot description {origin}", [str(exc)])) from None
     return desc
 

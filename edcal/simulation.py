@@ -20,10 +20,12 @@ def simulate(
     controller_config: str | None = None,
     rate_hz: float | None = None,
     keep_records: bool = True,
-    progress: Callable[[int], None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
     plant_substeps: int = 1,
 ) -> tuple[dict, PreparedRun]:
-    """Run one scenario in process. Returns (result record, the prepared run with its records)."""
+    """Run one scenario in process. Returns (result record, the prepared run with its records).
+
+    ``progress(done, total)`` is called every few thousand cycles."""
     run = prepare_run(controller, scenario, duration_s, robot, controller_config, rate_hz, keep_records)
     plant = Plant(run.desc, scenario=scenario, cycle_period_s=run.config.period_s, substeps=plant_substeps)
     hw = InProcessHardware(plant, JointScaling.from_description(run.desc))
@@ -33,7 +35,7 @@ def simulate(
         run.controller,
         run.trajectory.n_samples,
         record_index=index,
-        progress=progress,
+        progress=(lambda k: progress(k, run.trajectory.n_samples)) if progress else None,
         should_stop=lambda: "the robot left its reachable workspace" if plant.failed else None,
     )
     result = result_record(run, outcome.cycles, outcome.wall_s, outcome.stop_reason, {"mode": "in-process"})

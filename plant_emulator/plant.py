@@ -196,7 +196,7 @@ def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, pre
         out_pos[i] = c
         out_torque[i] = directions[i] * state[ST_TORQUE_ACTUAL + i]
     state[ST_STARTED] = 1.0
-    return ok
+    return ok and state[ST_FAILED] == 0.0
 
 
 class Plant:
