@@ -278,3 +278,14 @@ def test_bad_traffic_never_takes_either_side_down(rig):
     assert all(not n.faults for n in rep.nodes)
     text = rep.format_text()
     assert "wrong length" in text and "unknown id" in text
+
+
+def test_discovery_probes_silent_nodes_by_sdo(rig):
+    m = rig.master
+    m.discover(2.0)
+    for node in (1, 2, 3, 4):
+        m.sdo_write(node, 0x1017, 0, 0)  # heartbeat off
+    m.pump(0.3)
+    late = Cia402Master(rig.foreign, sdo_timeout_s=1.0)
+    found = late.discover(0.3)
+    assert sorted(found) == [1, 2, 3, 4] and {f.heard for f in found.values()} == {"sdo"}

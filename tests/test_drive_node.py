@@ -411,3 +411,23 @@ def test_bad_traffic_is_counted_and_the_node_keeps_answering(h):
     assert h.read(0x1000) == 0x00020192
     assert h.read(0x2F01, 3) == 2  # counters are visible over SDO too
     assert h.node.state is State.SWITCH_ON_DISABLED and not h.node.faults
+
+
+def test_event_timer_and_inhibit_time_of_an_event_driven_tpdo(h):
+    assert h.write(0x1800, 1, 0xC0000182) == 0
+    assert h.write(0x1800, 3, 500) == 0  # inhibit time 50 ms (100 us units)
+    assert h.write(0x1800, 5, 200) == 0  # event timer 200 ms
+    assert h.write(0x1800, 1, 0x40000182) == 0
+    h.nmt(NmtCommand.START)
+    assert len(h.take(0x180 + NODE)) == 1  # the statusword, once on start
+    h.now = 0.01
+    assert h.write(0x6040, 0, Command.SHUTDOWN) == 0
+    assert h.take(0x180 + NODE) == []  # within the inhibit time
+    h.node.poll(0.049)
+    assert h.take(0x180 + NODE) == []
+    h.node.poll(0.051)
+    assert [struct.unpack("<H", d)[0] for d in h.take(0x180 + NODE)] == [0x0231]
+    h.node.poll(0.2)
+    assert h.take(0x180 + NODE) == []
+    h.node.poll(0.252)  # event timer: 200 ms after the last transmission
+    assert [struct.unpack("<H", d)[0] for d in h.take(0x180 + NODE)] == [0x0231]

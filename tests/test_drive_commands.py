@@ -1,0 +1,51 @@
+"""``edcal emulate`` and ``edcal scan``: argument checks and user errors (exit status 2)."""
+
+from __future__ import annotations
+
+import pytest
+
+from edcal.cli import main
+
+
+def test_emulate_requires_lockstep(capsys):
+    assert main(["emulate", "--interface", "virtual", "--channel", "x", "--plant", "bench"]) == 2
+    assert "--lockstep" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["emulate", "--interface", "virtual", "--channel", "x", "--lockstep", "--plant", "bench",
+      "--cycle-period-us", "0"], "--cycle-period-us"),
+    (["emulate", "--interface", "virtual", "--channel", "x", "--lockstep", "--nodes", "1,200"], "1..127"),
+    (["emulate", "--interface", "virtual", "--channel", "x", "--lockstep", "--robot", "/nonexistent.toml"],
+     "no such file"),
+    (["emulate", "--interface", "no-such-interface", "--channel", "x", "--lockstep", "--plant", "bench"],
+     "cannot open CAN interface"),
+    (["scan", "--interface", "virtual", "--channel", "x", "--nodes", "a,b"], "--nodes"),
+    (["scan", "--interface", "no-such-interface", "--channel", "x"], "cannot open CAN interface"),
+])
+def test_user_errors_are_reported_cleanly(capsys, argv, needle):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+
+
+def test_emulate_runs_for_a_duration_and_reports(capsys, tmp_path):
+    out = tmp_path / "r.json"
+    assert main(["emulate", "--interface", "virtual", "--channel", "dur1", "--lockstep", "--plant", "bench",
+                 "--duration", "0.3", "--quiet", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "emulator stopped (duration reached)" in text and "node 4:" in text
+    import json
+
+    report = json.loads(out.read_text())
+    assert [n["node_id"] for n in report["nodes"]] == [1, 2, 3, 4]
+    assert all(n["boots"] == 1 for n in report["nodes"])
+
+
+def test_scan_with_nobody_on_the_bus(capsys):
+    assert main(["scan", "--interface", "virtual", "--channel", "empty1", "--timeout", "0.2",
+                 "--sdo-timeout", "0.1", "--nodes", "1,2", "--json"]) == 1
+    import json
+
+    result = json.loads(capsys.readouterr().out)
+    assert [n["answered"] for n in result["nodes"]] == [False, False] and result["all_match"] is False
