@@ -286,6 +286,8 @@ def test_discovery_probes_silent_nodes_by_sdo(rig):
     for node in (1, 2, 3, 4):
         m.sdo_write(node, 0x1017, 0, 0)  # heartbeat off
     m.pump(0.3)
+    while rig.foreign.recv(0) is not None:  # a master that joins now, not one that heard the boot-ups
+        pass
     late = Cia402Master(rig.foreign, sdo_timeout_s=1.0)
     found = late.discover(0.3)
     assert sorted(found) == [1, 2, 3, 4] and {f.heard for f in found.values()} == {"sdo"}
