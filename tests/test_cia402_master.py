@@ -158,6 +158,9 @@ def test_drive_fault_emcy_becomes_drive_fault(rig):
         m.cycle()
     assert (e.value.node, e.value.emcy_code) == (2, 0x9000)
     assert m.last_emcy[1].code == 0x9000
+    m.disable()  # the other drives are shut down, the faulted one is left alone
+    assert [decode_state(int(s)) for s in m.statusword] == [
+        State.READY_TO_SWITCH_ON, State.FAULT, State.READY_TO_SWITCH_ON, State.READY_TO_SWITCH_ON]
     with pytest.raises(DriveFault):
         m.enable()  # still in FAULT: the caller must reset first
     m.fault_reset()

@@ -257,10 +257,13 @@ class Cia402Master:
             self._pending_error = NmtStateChanged(node, state_name(state), state_name(self._expected_nmt))
 
     def _on_status(self, i: int, statusword: int) -> None:
+        previous = int(self.statusword[i])
         self.statusword[i] = statusword
         if self._pending_error is not None:
             return
         if statusword & Status.FAULT:
+            if previous & Status.FAULT:
+                return  # fault reaction active -> fault: the same fault, already reported
             rec = self.last_emcy[i]
             node = self.node_ids[i]
             if rec is not None:
@@ -652,12 +655,18 @@ class Cia402Master:
         self._enabled = True
 
     def disable(self, timeout_s: float = 1.0) -> None:
-        """Disable operation and shut down (torque off, drive in READY TO SWITCH ON)."""
+        """Disable operation and shut down (torque off, drives in READY TO SWITCH ON).
+
+        Drives already off (FAULT, SWITCH ON DISABLED, READY TO SWITCH ON) are left as they
+        are, so this is also the way out after a :class:`DriveFault` of one drive.
+        """
         self._enabled = False
         self.torque_unm[:] = 0
-        self._step(Command.DISABLE_OPERATION, (State.SWITCHED_ON, State.READY_TO_SWITCH_ON,
-                                               State.SWITCH_ON_DISABLED), timeout_s)
-        self._step(Command.SHUTDOWN, (State.READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED), timeout_s)
+        off = (State.FAULT, State.FAULT_REACTION_ACTIVE, State.SWITCH_ON_DISABLED, State.NOT_READY_TO_SWITCH_ON)
+        self._step(Command.DISABLE_OPERATION, (State.SWITCHED_ON, State.READY_TO_SWITCH_ON) + off, timeout_s,
+                   skip_if=off + (State.READY_TO_SWITCH_ON,))
+        self._step(Command.SHUTDOWN, (State.READY_TO_SWITCH_ON,) + off, timeout_s,
+                   skip_if=off + (State.READY_TO_SWITCH_ON,))
 
     def _step(self, command: int, reached: tuple[State, ...], timeout_s: float,
               skip_if: tuple[State, ...] = ()) -> None:

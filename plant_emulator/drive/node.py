@@ -165,6 +165,8 @@ class DriveNode:
     def _leave_operational(self, new_state: NmtState) -> None:
         was = self.nmt_state
         self.nmt_state = new_state
+        for c in self._rpdos:
+            c.received = None  # a PDO received before the state change must not act after a restart
         if was == NmtState.OPERATIONAL and new_state != NmtState.OPERATIONAL and power_stage_on(self.state):
             # CiA 402 "abort connection option": what to do when the master's link is lost.
             action = int(self._values[(PROTECTION, 5)])
