@@ -224,10 +224,16 @@ def _count_child(channel, uvcan_dir, mode, conn):
 # -- the measurements ---------------------------------------------------------------------------
 
 
+#: CPU of the child processes when --pin is on (the parent runs on another one).
+CHILD_CPU: int | None = None
+
+
 def _start(ctx, target, args):
     parent, child = ctx.Pipe()
     proc = ctx.Process(target=target, args=(*args, child), daemon=True)
     proc.start()
+    if CHILD_CPU is not None:
+        os.sched_setaffinity(proc.pid, {CHILD_CPU})
     if not parent.poll(30):
         proc.terminate()
         raise RuntimeError("benchmark child did not start")
@@ -285,11 +291,11 @@ def latency(ctx, uvcan_dir: str, mode: str, samples: int) -> dict:
     return result
 
 
-def throughput(ctx, uvcan_dir: str, mode: str, frames: int) -> dict:
+def throughput(ctx, uvcan_dir: str, mode: str, frames: int, tx_queue_bytes=None) -> dict:
     import can
 
     channel = f"thr-{mode}"
-    with can.Bus(interface="uvcan", channel=channel, uvcan_dir=uvcan_dir) as bus:
+    with can.Bus(interface="uvcan", channel=channel, uvcan_dir=uvcan_dir, tx_queue_bytes=tx_queue_bytes) as bus:
         proc, conn = _start(ctx, _count_child, (channel, uvcan_dir, mode))
         try:
             t0 = time.perf_counter()
@@ -334,9 +340,23 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=300000, help="frames per throughput run (default 300000)")
     parser.add_argument("--repeat", type=int, default=3, help="throughput runs per mode, median reported (default 3)")
     parser.add_argument("--floor-seconds", type=float, default=1.0, help="length of the stall-floor loop (default 1 s)")
+    parser.add_argument("--tx-queue-bytes", type=int, default=None,
+                        help="the sender's tx_queue_bytes in the throughput runs (default: kernel default)")
+    parser.add_argument("--no-pin", dest="pin", action="store_false",
+                        help="do not pin the two processes to separate CPUs (pinned by default)")
     parser.add_argument("--json", action="store_true", help="print one JSON document instead of tables")
     args = parser.parse_args(argv)
 
+    global CHILD_CPU
+    pinned = None
+    cpus = sorted(os.sched_getaffinity(0))
+    if args.pin and len(cpus) >= 2:
+        # Sender and receiver on cores of their own, as the controller and the emulator
+        # would be deployed: without it the scheduler sometimes stacks both on one core
+        # and a run's throughput halves.
+        pinned = {"parent": cpus[0], "child": cpus[1]}
+        os.sched_setaffinity(0, {cpus[0]})
+        CHILD_CPU = cpus[1]
     ctx = mp.get_context("spawn")
     uvcan_dir = tempfile.mkdtemp(prefix="uvcan-bench-")
     log = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else (lambda *a: print(*a, flush=True))
@@ -352,7 +372,7 @@ def main(argv=None) -> int:
         thr = {}
         for mode in ("block", "poll"):
             log(f"throughput, {mode} mode, {args.repeat} x {args.frames} frames ...")
-            runs = [throughput(ctx, uvcan_dir, f"{mode}", args.frames) for _ in range(args.repeat)]
+            runs = [throughput(ctx, uvcan_dir, mode, args.frames, args.tx_queue_bytes) for _ in range(args.repeat)]
             # The machine's noise moves single runs by a factor of two: report the median
             # run (by delivered rate) and every run's rates.
             runs.sort(key=lambda r: r["delivered_frames_per_s"])
@@ -364,6 +384,8 @@ def main(argv=None) -> int:
 
     result = {
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "kernel": platform.release()},
+        "pinned_cpus": pinned,
+        "tx_queue_bytes": args.tx_queue_bytes,
         "stall_floor": floor,
         "stall_floor_after": floor_after,
         "latency_one_way": lat,
@@ -376,6 +398,7 @@ def main(argv=None) -> int:
         return 0
     f = floor
     print()
+    print("processes pinned to CPUs " + (f"{pinned['parent']} and {pinned['child']}" if pinned else "(not pinned)"))
     print(
         f"stall floor (busy loop {f['seconds']} s): {100 * f['lost_fraction_gaps_over_10us']:.2f} % lost in gaps > 10 us, "
         f"{f['gaps_over_100us_per_s']:.0f} gaps > 100 us per s, longest {f['longest_gap_us']:.0f} us"

@@ -592,6 +592,51 @@ def test_shutdown_wakes_a_thread_blocked_in_recv(uvcan_channel):
     assert "error" in outcome
 
 
+def test_senders_scan_the_directory_only_when_membership_changes(uvcan_channel, monkeypatch):
+    from drivers.uvcan.channel_dir import ChannelDir
+
+    scans = []
+    real = ChannelDir.endpoint_names
+    monkeypatch.setattr(ChannelDir, "endpoint_names", lambda self: scans.append(1) or real(self))
+    with open_bus(uvcan_channel) as a, open_bus(uvcan_channel) as b:
+        a.send(can.Message(arbitration_id=1, is_extended_id=False))  # sees b's join: one scan
+        before = len(scans)
+        for _ in range(100):
+            a.send(can.Message(arbitration_id=1, is_extended_id=False))
+        assert len(scans) == before
+        with open_bus(uvcan_channel):
+            a.send(can.Message(arbitration_id=2, is_extended_id=False))
+            assert len(scans) > before and a.stats.peers == 2
+        assert len(recv_all(b, 102)) == 102
+
+
+def test_channel_directory_of_another_format_is_refused(uvcan_channel, uvcan_dir):
+    (uvcan_dir / uvcan_channel).mkdir()
+    (uvcan_dir / uvcan_channel / "generation").write_bytes(b"something else entirely")
+    with pytest.raises(UVCanConfigError, match="not written by this uvcan version"):
+        open_bus(uvcan_channel)
+
+
+def _frames_until_first_drop(channel: str, **kwargs) -> int:
+    with open_bus(channel, **kwargs) as sender, open_bus(channel) as never_reads:
+        sent = 0
+        while sender.stats.tx_dropped == 0:
+            sender.send(can.Message(arbitration_id=1, is_extended_id=False, data=bytes(8)))
+            sent += 1
+            assert sent < 1_000_000
+        assert never_reads.stats.rx_frames == 0
+        return sent - 1
+
+
+def test_tx_queue_bytes_sets_the_depth_of_the_queue_towards_each_peer(uvcan_channel):
+    default = _frames_until_first_drop(uvcan_channel)
+    deeper = _frames_until_first_drop(uvcan_channel, tx_queue_bytes=1 << 20)
+    assert 100 < default < deeper
+    for bad in (0, 100, -1, "big", 1.5, True):
+        with pytest.raises(UVCanConfigError, match="tx_queue_bytes"):
+            open_bus(uvcan_channel, tx_queue_bytes=bad)
+
+
 def test_busy_poll_option_is_validated(uvcan_channel):
     with pytest.raises(UVCanConfigError, match="busy_poll_us"):
         open_bus(uvcan_channel, busy_poll_us=-5)

@@ -76,8 +76,9 @@ class UVCanStats:
     rx_frames: int
     #: Copies of this node's frames that a peer's full queue refused (summed over peers).
     tx_dropped: int
-    #: Frames sent to this node that it never got: gaps in each sender's sequence numbers,
-    #: plus own echoes lost because this node's echo queue was full.
+    #: Frames sent to this node that it never got: gaps in each sender's sequence numbers
+    #: (a gap is seen when that sender's next frame arrives), plus own echoes lost because
+    #: this node's echo queue was full.
     rx_dropped: int
     #: Nodes this node sends to.
     peers: int
@@ -114,6 +115,10 @@ class UVCanBus(BusABC):
     :param busy_poll_us: a receive that would block first polls without sleeping for up
         to this long (like SO_BUSY_POLL): waking a sleeping process costs tens of us on
         these machines; spinning costs a core. Default 0 (sleep at once).
+    :param tx_queue_bytes: socket buffer of each connection to a peer, i.e. the depth of
+        the queue towards it (SO_SNDBUF: the kernel doubles it and caps it at
+        ``net.core.wmem_max``). Default: the kernel's (208 KiB, about 270 frames, like a
+        vcan socket's receive buffer); 1 MiB gives about 2,700 where wmem_max allows.
     :param kwargs: other python-can options (``bitrate``, ``data_bitrate``, ...) are
         accepted and ignored: a virtual channel has no bit timing.
 
@@ -133,9 +138,17 @@ class UVCanBus(BusABC):
         fd: bool = True,
         uvcan_dir: Optional[str | os.PathLike] = None,
         busy_poll_us: float = 0.0,
+        tx_queue_bytes: Optional[int] = None,
         **kwargs: object,
     ):
         self.channel = validate_channel(channel)
+        if tx_queue_bytes is not None and (
+            not isinstance(tx_queue_bytes, int) or isinstance(tx_queue_bytes, bool) or not 4096 <= tx_queue_bytes <= 1 << 30
+        ):
+            raise UVCanConfigError(
+                f"tx_queue_bytes must be a whole number of bytes from 4096 to 2**30, not {tx_queue_bytes!r}"
+            )
+        self._tx_queue_bytes = tx_queue_bytes
         try:
             busy = float(busy_poll_us)
         except (TypeError, ValueError):
@@ -191,6 +204,8 @@ class UVCanBus(BusABC):
                 self._loop_r, self._loop_w = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
                 self._loop_r.setblocking(False)
                 self._loop_w.setblocking(False)
+                if tx_queue_bytes:
+                    self._loop_w.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, tx_queue_bytes)
                 self._loop_send = self._loop_w.send
                 self._incoming[self._loop_r.fileno()] = _Incoming(self._loop_r, is_rx=False)
                 self._epoll.register(self._loop_r.fileno(), _EPOLLIN)
@@ -225,7 +240,7 @@ class UVCanBus(BusABC):
             self._out.pop(name).close()
         for name in present:
             if name not in self._out:
-                sock = directory.connect(name)
+                sock = directory.connect(name, self._tx_queue_bytes)
                 if sock is not None:
                     self._out[name] = sock
         self._rebuild_out()
@@ -244,7 +259,7 @@ class UVCanBus(BusABC):
             self._tails.pop(name, None)
             # A refused reconnect removes the stale endpoint of a killed node; a node
             # that is still there (it only dropped this connection) gets a new one.
-            sock = self._dir.connect(name)
+            sock = self._dir.connect(name, self._tx_queue_bytes)
             if sock is not None:
                 self._out[name] = sock
         self._rebuild_out()

@@ -81,11 +81,12 @@ def default_base_dir() -> Path:
 
 def resolve_base_dir(explicit: str | os.PathLike | None) -> tuple[Path, bool]:
     """The endpoint directory and whether it is the default (which must be ours alone)."""
+    # Absolute, so that processes started from different directories meet in one place.
     if explicit is not None and str(explicit) != "":
-        return Path(explicit), False
+        return Path(explicit).expanduser().absolute(), False
     env = os.environ.get(ENV_DIR)
     if env:
-        return Path(env), False
+        return Path(env).expanduser().absolute(), False
     return default_base_dir(), True
 
 
@@ -234,7 +235,7 @@ class ChannelDir:
                     self.unlink(name)
         return names
 
-    def connect(self, name: str) -> socket.socket | None:
+    def connect(self, name: str, sndbuf: int | None = None) -> socket.socket | None:
         """A non-blocking connection to endpoint ``name``, or None if it is gone or dead.
 
         A refused connection means nobody listens on that published name any more (its
@@ -242,6 +243,10 @@ class ChannelDir:
         """
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
         sock.setblocking(False)
+        if sndbuf:
+            # The queue towards that peer: the kernel doubles this and caps it at
+            # net.core.wmem_max.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, sndbuf)
         try:
             sock.connect(self.sock_path(name))
         except OSError as exc:
