@@ -294,3 +294,22 @@ def test_discovery_probes_silent_nodes_by_sdo(rig):
     late = Cia402Master(rig.foreign, sdo_timeout_s=1.0)
     found = late.discover(0.3)
     assert sorted(found) == [1, 2, 3, 4] and {f.heard for f in found.values()} == {"sdo"}
+
+
+def test_standard_per_mille_target_torque_for_drives_without_0x2071():
+    from drivers.cia402.setup import CONTROLWORD, PdoSetup
+
+    setup = DriveSetup(rpdos={1: PdoSetup(1, (CONTROLWORD, (0x6071, 0)))})
+    r = Rig(setup=setup)
+    try:
+        m = r.master
+        r.bring_up()
+        assert r.master.sdo_read(1, 0x1600, 2) == 0x60710010
+        m.read()
+        m.write(np.array([2_200_000, -22_000_000, 1_000, 10**9], np.int64))
+        m.read()
+        # 100 and -1000 per mille of 22 N m; 1 mN m rounds to 0; 1000 N m saturates at 0x6071's limit.
+        assert list(r.plant.torque) == pytest.approx([2.2, -22.0, 0.0, 127.0], abs=1e-12)
+        assert m.sdo_read(4, 0x6071) == 5773
+    finally:
+        r.close()

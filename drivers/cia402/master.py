@@ -157,6 +157,14 @@ class Cia402Master:
         cmd = self.setup.rpdos[self.setup.command_rpdo].mapping
         self._command = struct.Struct("<" + "".join(
             FIXED_FORMATS[od0.entry(*k).data_type][1:] for k in cmd))
+        # The torque object is micro N m (0x2071 of the EDCAL drive) or, on a drive without
+        # it, the standard 0x6071 in per mille of the rated torque 0x6076 [mN m]:
+        # per mille = micro N m / rated mN m. The divisor is read from the drive at configure.
+        self._torque_per_mille = cmd[1] == TARGET_TORQUE_PERMILLE
+        self._rated_mnm = np.full(n, int(od0.entry(*RATED_TORQUE).default) if od0.get(*RATED_TORQUE) else 1,
+                                  np.int64)
+        torque_entry = od0.entry(*cmd[1])
+        self._torque_range = torque_entry.natural_range()
         self._sync_msg = can.Message(arbitration_id=cob.SYNC, data=b"", is_extended_id=False)
         self._rpdo_msgs = [
             can.Message(arbitration_id=cob.rpdo(self.setup.command_rpdo, nid),
@@ -468,6 +476,11 @@ class Cia402Master:
         if decode_state(statusword) in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
             raise ConfigurationMismatch(
                 f"drive {nid} is {cia402_state_name(statusword)}: disable it before configuring")
+        if self._torque_per_mille:
+            rated = int(self.sdo_read(nid, *RATED_TORQUE))
+            if rated <= 0:
+                raise ConfigurationMismatch(f"drive {nid} reports a rated torque 0x6076 of {rated} mN m")
+            self._rated_mnm[self._index_of[nid]] = rated
         s = self.setup
         for e in s.parameter_writes(od):
             self._write_noted(nid, e.index, e.subindex, e.value, e.purpose)
@@ -611,6 +624,13 @@ class Cia402Master:
         cw, tq = self.controlword, self.torque_unm
         send = self.bus.send
         try:
+            if self._torque_per_mille:
+                lo, hi = self._torque_range
+                for i, msg in enumerate(self._rpdo_msgs):
+                    v = round(int(tq[i]) / int(self._rated_mnm[i]))
+                    pack_into(msg.data, 0, int(cw[i]), lo if v < lo else hi if v > hi else v)
+                    send(msg)
+                return
             for i, msg in enumerate(self._rpdo_msgs):
                 pack_into(msg.data, 0, int(cw[i]), int(tq[i]))
                 send(msg)
@@ -727,6 +747,8 @@ class Cia402Master:
 
 DEVICE_TYPE_KEY = (0x1000, 0)
 HEARTBEAT_KEY = (0x1017, 0)
+TARGET_TORQUE_PERMILLE = (0x6071, 0)
+RATED_TORQUE = (0x6076, 0)
 
 
 def open_bus(interface: str, channel: str, **kwargs) -> can.BusABC:

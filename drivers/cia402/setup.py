@@ -49,7 +49,9 @@ class DriveSetup:
     cycle_period_us: int = 100
     heartbeat_ms: int = 100
     mode: int = int(Mode.CYCLIC_SYNC_TORQUE)
-    #: RPDO number -> setup; the command RPDO maps controlword + target torque [micro N m].
+    #: RPDO number -> setup; the command RPDO maps controlword + target torque: 0x2071
+    #: [micro N m] of the EDCAL drive, or the standard 0x6071 [per mille of 0x6076] for a
+    #: drive without it (the master converts; the resolution is then 0x6076 / 1000).
     rpdos: dict[int, PdoSetup] = field(default_factory=lambda: {
         1: PdoSetup(1, (CONTROLWORD, TARGET_TORQUE_UNM))})
     #: TPDO number -> setup; statusword on change, position + velocity every SYNC.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from dualv.errors import UserError
 
@@ -25,6 +26,8 @@ def register(subparsers) -> None:
     p.add_argument("--nodes", default="1,2,3,4", help="node ids to look for, comma separated, joint order")
     p.add_argument("--timeout", type=float, default=1.0, help="seconds to listen for heartbeats")
     p.add_argument("--sdo-timeout", type=float, default=0.5, help="seconds to wait for each SDO answer")
+    p.add_argument("--eds", default=None,
+                   help="EDS of the drives (default: the emulated drive's, drivers/data/edcal_drive.eds)")
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of a table")
     p.set_defaults(func=run)
 
@@ -47,11 +50,18 @@ def run(args: argparse.Namespace) -> int:
     ids = _node_ids(args.nodes)
     if args.timeout <= 0 or args.sdo_timeout <= 0:
         raise UserError("--timeout and --sdo-timeout must be > 0 seconds")
+    if args.eds is not None and not Path(args.eds).is_file():
+        raise UserError(f"--eds {args.eds}: no such file")
     bus = open_bus(args.interface, args.channel)
     try:
         if not args.json:
             print(f"scanning {args.interface}:{args.channel} for nodes {ids} ...", file=sys.stderr)
-        master = Cia402Master(bus, ids, sdo_timeout_s=args.sdo_timeout)
+        try:
+            master = Cia402Master(bus, ids, sdo_timeout_s=args.sdo_timeout, eds_path=args.eds)
+        except Exception as exc:  # an EDS canopen cannot parse, or one without the mapped objects
+            if args.eds is None:
+                raise
+            raise UserError(f"--eds {args.eds}: not usable for this driver: {exc}") from exc
         scans = scan_nodes(master, args.timeout)
     finally:
         bus.shutdown()
