@@ -431,3 +431,23 @@ def test_event_timer_and_inhibit_time_of_an_event_driven_tpdo(h):
     assert h.take(0x180 + NODE) == []
     h.node.poll(0.252)  # event timer: 200 ms after the last transmission
     assert [struct.unpack("<H", d)[0] for d in h.take(0x180 + NODE)] == [0x0231]
+
+
+def test_acyclic_synchronous_tpdo_sends_on_sync_only_when_changed(h):
+    assert h.write(0x1801, 1, 0xC0000282) == 0
+    assert h.write(0x1801, 2, 0) == 0
+    assert h.write(0x1801, 1, 0x40000282) == 0
+    h.nmt(NmtCommand.START)
+    h.take()
+    for position in (5, 5, 5, 6, 6):
+        h.sync(position=position)
+    assert [struct.unpack("<ii", d)[0] for d in h.take(0x280 + NODE)] == [5, 6]
+
+
+def test_node_report_lists_faults_and_state(h):
+    h.enable()
+    h.node.inject_fault(0x1000, "test")
+    rep = h.node.report()
+    assert rep.cia402_state == "FAULT_REACTION_ACTIVE" and rep.faults[0].emcy_code == 0x1000
+    assert rep.to_dict()["faults"][0]["text"] == "test"
+    assert rep.mode_display == 10 and rep.boots == 1
