@@ -313,3 +313,12 @@ def test_standard_per_mille_target_torque_for_drives_without_0x2071():
         assert m.sdo_read(4, 0x6071) == 5773
     finally:
         r.close()
+
+
+def test_enable_before_start_is_a_clear_error(rig):
+    from drivers.cia402 import DriveError
+
+    rig.master.discover(2.0)
+    rig.master.configure()
+    with pytest.raises(DriveError, match="call start"):
+        rig.master.enable()

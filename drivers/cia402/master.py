@@ -660,6 +660,8 @@ class Cia402Master:
         must be OPERATIONAL (:meth:`start`). A drive in FAULT raises :class:`DriveFault`:
         call :meth:`fault_reset` first.
         """
+        if self._expected_nmt != NmtState.OPERATIONAL:
+            raise DriveError("the drives exchange PDOs only in OPERATIONAL: call start() before enable()")
         self.torque_unm[:] = 0
         self.refresh_statuswords()
         for i, s in enumerate(self.statusword):
