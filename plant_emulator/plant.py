@@ -38,7 +38,9 @@ ST_I2T = 14  # I^2 t accumulators (4) [N^2 m^2 s]
 ST_TIME = 18  # plant time [s]
 ST_STARTED = 19  # 1.0 after the first SYNC
 ST_FAILED = 20  # 1.0 once the mechanism left the reachable workspace
-ST_SIZE = 21
+ST_CARRY = 21  # real time: wall time not yet integrated (less than one sub-step) [s]
+ST_SINCE_SAMPLE = 22  # real time: plant time integrated since the last encoder sample [s]
+ST_SIZE = 23
 
 # Layout of the drive-parameter array.
 DP_PERIOD = 0  # SYNC period [s]
@@ -127,9 +129,32 @@ def rk4_step(geo, pp, state, h, t0_in_period, lag, work):
 @njit(cache=True)
 def integrate(geo, pp, dp, state, duration, work):
     """Advance the mechanism by ``duration`` seconds in ``substeps`` equal RK4 steps under
-    the active command, then move the lagged torque and the I^2 t accumulators along."""
+    the active command (lock-step: ``duration`` is one SYNC period)."""
     n = int(dp[DP_SUBSTEPS])
-    h = duration / n
+    return integrate_steps(geo, pp, dp, state, n, duration / n, duration, work)
+
+
+@njit(cache=True)
+def advance_realtime(geo, pp, dp, state, elapsed, work):
+    """Real time: integrate ``elapsed`` wall seconds in fixed sub-steps of
+    period / substeps; what is left of a sub-step is carried to the next call."""
+    h = dp[DP_PERIOD] / dp[DP_SUBSTEPS]
+    total = elapsed + state[ST_CARRY]
+    n = int(total / h)
+    if n < 0:
+        n = 0
+    state[ST_CARRY] = total - n * h
+    if n == 0 or state[ST_FAILED] != 0.0:
+        return state[ST_FAILED] == 0.0
+    duration = n * h
+    state[ST_SINCE_SAMPLE] += duration
+    return integrate_steps(geo, pp, dp, state, n, h, duration, work)
+
+
+@njit(cache=True)
+def integrate_steps(geo, pp, dp, state, n, h, duration, work):
+    """``n`` RK4 steps of ``h`` (``duration`` = n h) under the active command, then move
+    the lagged torque and the I^2 t accumulators along."""
     lag = dp[DP_TORQUE_LAG]
     tau0 = work[0]
     for i in range(4):
@@ -156,13 +181,21 @@ def integrate(geo, pp, dp, state, duration, work):
 
 
 @njit(cache=True)
-def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, prev_counts, out_pos, out_vel, out_torque, out_limited, work):
-    """One SYNC (see the module docstring). Returns False if the mechanism left the workspace
-    (the state is then frozen; the emulator reports it)."""
+def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, prev_counts, out_pos, out_vel, out_torque, out_limited, work, elapsed):
+    """One SYNC (see the module docstring). ``elapsed`` <= 0: lock-step, integrate exactly one
+    period; > 0: real time, integrate the wall time since the last call in fixed sub-steps.
+    Returns False if the mechanism left the workspace (the state is then frozen)."""
     period = dp[DP_PERIOD]
     ok = True
     if state[ST_STARTED] != 0.0 and state[ST_FAILED] == 0.0:
-        ok = integrate(geo, pp, dp, state, period, work)
+        if elapsed <= 0.0:
+            ok = integrate(geo, pp, dp, state, period, work)
+            since = period
+        else:
+            ok = advance_realtime(geo, pp, dp, state, elapsed, work)
+            since = state[ST_SINCE_SAMPLE]
+    else:
+        since = period
     i2t_max = dp[DP_I2T_MAX]
     for i in range(4):
         target = 0.0
@@ -188,15 +221,56 @@ def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, pre
     first = state[ST_STARTED] == 0.0
     for i in range(4):
         c = units.rad_to_counts(q[i], cpr, offsets[i], directions[i]) if status == kin.IK_OK else prev_counts[i]
-        if first:
-            out_vel[i] = 0
+        if first or since <= 0.0:
+            # no sample yet, or no plant time elapsed since the last one: keep the estimate
+            out_vel[i] = 0 if first else out_vel[i]
         else:
-            out_vel[i] = round((c - prev_counts[i]) / period)
+            out_vel[i] = round((c - prev_counts[i]) / since)
         prev_counts[i] = c
         out_pos[i] = c
         out_torque[i] = directions[i] * state[ST_TORQUE_ACTUAL + i]
     state[ST_STARTED] = 1.0
+    state[ST_SINCE_SAMPLE] = 0.0
     return ok and state[ST_FAILED] == 0.0
+
+
+# Layout of the two buffers that carry everything one SYNC needs, so that the per-cycle call
+# passes four arrays (numba's dispatch costs ~80 ns per argument).
+F_GEO = 0
+F_PP = F_GEO + kin.GEO_SIZE
+F_DP = F_PP + dyn.PP_SIZE
+F_STATE = F_DP + DP_SIZE
+F_TORQUE = F_STATE + ST_SIZE
+F_WORK = F_TORQUE + 4
+F_SIZE = F_WORK + 14 * 4
+I_OFFSETS = 0
+I_DIRECTIONS = 4
+I_PREV = 8
+I_POS = 12
+I_VEL = 16
+I_SIZE = 20
+
+
+@njit(cache=True)
+def plant_sync_packed(fbuf, ibuf, out_limited, target_unm, enabled, elapsed):
+    """:func:`plant_sync` on the packed buffers of a :class:`Plant`."""
+    return plant_sync(
+        fbuf[F_GEO:F_PP],
+        fbuf[F_PP:F_DP],
+        fbuf[F_DP:F_STATE],
+        fbuf[F_STATE:F_TORQUE],
+        target_unm,
+        enabled,
+        ibuf[I_OFFSETS:I_DIRECTIONS],
+        ibuf[I_DIRECTIONS:I_PREV],
+        ibuf[I_PREV:I_POS],
+        ibuf[I_POS:I_VEL],
+        ibuf[I_VEL:I_SIZE],
+        fbuf[F_TORQUE:F_WORK],
+        out_limited,
+        fbuf[F_WORK:F_SIZE].reshape((14, 4)),
+        elapsed,
+    )
 
 
 class Plant:
@@ -222,9 +296,16 @@ class Plant:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
         self.desc = desc
         self.scenario = scenario
-        self.geo = desc.geometry()
-        self.pp = dyn.plant_parameters(desc, scenario, friction=friction, gravity=gravity)
-        self.dp = np.zeros(DP_SIZE)
+        self._f = np.zeros(F_SIZE)
+        self._i = np.zeros(I_SIZE, dtype=np.int64)
+        # named views into the packed buffers
+        self.geo = self._f[F_GEO:F_PP]
+        self.pp = self._f[F_PP:F_DP]
+        self.dp = self._f[F_DP:F_STATE]
+        self.state = self._f[F_STATE:F_TORQUE]
+        self._work = self._f[F_WORK:F_SIZE].reshape((14, 4))
+        self.geo[:] = desc.geometry()
+        self.pp[:] = dyn.plant_parameters(desc, scenario, friction=friction, gravity=gravity)
         self.dp[DP_PERIOD] = cycle_period_s
         self.dp[DP_SUBSTEPS] = int(substeps)
         self.dp[DP_TORQUE_LAG] = desc.torque_lag
@@ -232,50 +313,41 @@ class Plant:
         self.dp[DP_CONTINUOUS] = desc.continuous_torque
         self.dp[DP_I2T_MAX] = (desc.peak_torque**2 - desc.continuous_torque**2) * desc.i2t_time
         self.dp[DP_COUNTS_PER_REV] = desc.counts_per_rev
-        self.offsets = desc.joint_offset_counts.astype(np.int64).copy()
-        self.directions = desc.joint_direction.astype(np.int64).copy()
-        self.state = np.zeros(ST_SIZE)
+        self.offsets = self._i[I_OFFSETS:I_DIRECTIONS]
+        self.directions = self._i[I_DIRECTIONS:I_PREV]
+        self._prev_counts = self._i[I_PREV:I_POS]
+        self.offsets[:] = desc.joint_offset_counts
+        self.directions[:] = desc.joint_direction
         pose = desc.home_pose if initial_pose is None else np.asarray(initial_pose, dtype=float)
         self.state[ST_POSE : ST_POSE + 3] = pose
         if initial_pose_dot is not None:
             self.state[ST_POSE_DOT : ST_POSE_DOT + 3] = np.asarray(initial_pose_dot, dtype=float)
-        self._prev_counts = np.zeros(4, dtype=np.int64)
-        self._work = np.zeros((14, 4))
         self.feedback = Feedback(
-            position_counts=np.zeros(4, dtype=np.int64),
-            velocity_counts_per_s=np.zeros(4, dtype=np.int64),
-            torque_actual_nm=np.zeros(4),
+            position_counts=self._i[I_POS:I_VEL],
+            velocity_counts_per_s=self._i[I_VEL:I_SIZE],
+            torque_actual_nm=self._f[F_TORQUE:F_WORK],
             torque_limited=np.zeros(4, dtype=np.bool_),
         )
         self.ok = True
 
     # -- the SYNC step -----------------------------------------------------------------
-    def sync(self, target_torque_unm: np.ndarray, enabled: np.ndarray) -> Feedback:
-        fb = self.feedback
-        self.ok = plant_sync(
-            self.geo,
-            self.pp,
-            self.dp,
-            self.state,
-            target_torque_unm,
-            enabled,
-            self.offsets,
-            self.directions,
-            self._prev_counts,
-            fb.position_counts,
-            fb.velocity_counts_per_s,
-            fb.torque_actual_nm,
-            fb.torque_limited,
-            self._work,
-        )
-        return fb
+    def sync(self, target_torque_unm: np.ndarray, enabled: np.ndarray, elapsed_s: float = 0.0) -> Feedback:
+        """One SYNC: ``target_torque_unm`` (int64, 4) on the drive axes, ``enabled`` (bool, 4).
 
-    def advance(self, duration_s: float) -> bool:
-        """Integrate ``duration_s`` under the active command without a SYNC (real-time mode:
-        the plant follows the wall clock between SYNCs)."""
-        if self.state[ST_FAILED] != 0.0 or duration_s <= 0.0:
-            return self.state[ST_FAILED] == 0.0
-        return bool(integrate(self.geo, self.pp, self.dp, self.state, duration_s, self._work))
+        ``elapsed_s`` 0 (lock-step): the plant advances exactly one SYNC period. > 0 (real
+        time): it advances the wall time since the previous ``sync``/``advance`` call, in
+        fixed sub-steps, and the drives' velocity estimate divides by the time integrated.
+        """
+        self.ok = plant_sync_packed(self._f, self._i, self.feedback.torque_limited, target_torque_unm, enabled, elapsed_s)
+        return self.feedback
+
+    def advance(self, elapsed_s: float) -> bool:
+        """Real time, between SYNCs: integrate ``elapsed_s`` wall seconds under the active
+        command in fixed sub-steps (the remainder of a sub-step carries over), so the robot
+        keeps moving, and coasting, whatever the controller does."""
+        if elapsed_s <= 0.0:
+            return not self.failed
+        return bool(advance_realtime(self.geo, self.pp, self.dp, self.state, elapsed_s, self._work))
 
     # -- inspection ----------------------------------------------------------------------
     @property
@@ -305,5 +377,20 @@ class Plant:
 
 
 def build_plant(robot_path: str | None, scenario: str, cycle_period_s: float, **kwargs) -> Plant:
-    """The plant for a description file (None: the shipped default) and scenario."""
-    return Plant(load_description(robot_path), scenario=scenario, cycle_period_s=cycle_period_s, **kwargs)
+    """The plant for a description file (None: the shipped default) and scenario, with its
+    kernels loaded (numba compiles or loads them on first call: hundreds of milliseconds
+    that must not fall into the first SYNC)."""
+    desc = load_description(robot_path)
+    warm_up(desc)
+    return Plant(desc, scenario=scenario, cycle_period_s=cycle_period_s, **kwargs)
+
+
+def warm_up(desc: RobotDescription) -> None:
+    """Run every per-SYNC kernel once on a throw-away plant."""
+    scratch = Plant(desc)
+    zero = np.zeros(4, dtype=np.int64)
+    off = np.zeros(4, dtype=np.bool_)
+    scratch.sync(zero, off)
+    scratch.sync(zero, off)
+    scratch.sync(zero, off, elapsed_s=1e-4)
+    scratch.advance(1e-4)

@@ -1,0 +1,152 @@
+"""Benchmark of the numerical core: one plant step, one control step, the trajectory
+precomputation, and a 20 s in-process simulation at 10 kHz.
+
+Prints percentiles of per-call times next to the machine's stall floor measured in the same
+run (a busy loop reading the clock), and the simulation's wall time as a ratio to real time.
+Numbers, not assertions: the machine is shared and noisy.
+
+    python benchmarks/bench_model.py [--runs N] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from dualv.description import load_description
+from dualv.trajectory import build_trajectory
+from plant_emulator.plant import Plant
+from rt_controller.config import load_controller_config
+from rt_controller.controller import Controller
+from rt_controller.telemetry.record import empty_records
+
+
+def stall_floor(seconds: float = 1.0, gap_us: float = 10.0) -> dict:
+    """Fraction of a busy loop's time lost in gaps longer than ``gap_us``, and gaps > 100 us/s."""
+    clock = time.perf_counter_ns
+    end = clock() + int(seconds * 1e9)
+    prev = clock()
+    lost = 0
+    long_gaps = 0
+    start = prev
+    while prev < end:
+        now = clock()
+        d = now - prev
+        if d > gap_us * 1e3:
+            lost += d
+            if d > 100e3:
+                long_gaps += 1
+        prev = now
+    total = prev - start
+    return {"stall_pct": 100.0 * lost / total, "stalls_over_100us_per_s": long_gaps / (total / 1e9)}
+
+
+def percentiles(samples_ns: np.ndarray) -> dict:
+    us = samples_ns / 1e3
+    return {k: float(np.percentile(us, p)) for k, p in (("p50", 50), ("p99", 99), ("p999", 99.9))} | {"max": float(us.max())}
+
+
+def bench_plant(n: int) -> dict:
+    desc = load_description()
+    plant = Plant(desc, initial_pose_dot=[0.02, -0.03, 0.1])
+    torque = np.array([1_000_000, -500_000, 250_000, 0], dtype=np.int64)
+    on = np.ones(4, dtype=np.bool_)
+    plant.sync(torque, on)
+    clock = time.perf_counter_ns
+    out = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        t0 = clock()
+        plant.sync(torque, on)
+        out[i] = clock() - t0
+        if i % 2000 == 1999:
+            torque = -torque  # keep the robot near home
+    return percentiles(out)
+
+
+def bench_control(n: int, kind: str) -> dict:
+    desc = load_description()
+    cfg = load_controller_config(kind)
+    traj = build_trajectory(desc, cfg.rate_hz, 2.0)
+    recs = empty_records(1)
+    ctrl = Controller(cfg, desc, traj, records=recs)
+    q = traj.q[0].copy()
+    qd = np.zeros(4)
+    clock = time.perf_counter_ns
+    step = np.empty(n, dtype=np.int64)
+    post = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        k = i % traj.n_samples
+        q[:] = traj.q[k] + 1e-4
+        t0 = clock()
+        ctrl.update(k, q, qd, 0)
+        t1 = clock()
+        ctrl.post(0)
+        t2 = clock()
+        step[i] = t1 - t0
+        post[i] = t2 - t1
+    return {"update_us": percentiles(step), "post_us": percentiles(post)}
+
+
+def bench_trajectory(runs: int) -> dict:
+    desc = load_description()
+    build_trajectory(desc, 10000.0, 20.0)
+    t = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        build_trajectory(desc, 10000.0, 20.0)
+        t.append(time.perf_counter() - t0)
+    return {"table2_20s_at_10khz_s": {"median": float(np.median(t)), "min": float(min(t)), "max": float(max(t))}}
+
+
+def bench_simulation(runs: int) -> dict:
+    from edcal.simulation import simulate
+
+    simulate("edcal", "nominal", 1.0, keep_records=False)  # compile
+    out = {}
+    for kind in ("dcal", "edcal"):
+        walls = [simulate(kind, "nominal", 20.0, keep_records=False)[0]["wall_s"] for _ in range(runs)]
+        out[kind] = {
+            "wall_s_median": float(np.median(walls)),
+            "wall_s_min": float(min(walls)),
+            "wall_s_max": float(max(walls)),
+            "realtime_factor_median": 20.0 / float(np.median(walls)),
+        }
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=3, help="repetitions of the whole-run measurements (default 3)")
+    ap.add_argument("--calls", type=int, default=100_000, help="calls per per-step measurement (default 100000)")
+    ap.add_argument("--json", metavar="PATH", help="also write the numbers as JSON")
+    args = ap.parse_args()
+    result = {"floor": stall_floor()}
+    result["plant_sync_us"] = bench_plant(args.calls)
+    result["control"] = {k: bench_control(args.calls, k) for k in ("dcal", "edcal")}
+    result["trajectory"] = bench_trajectory(args.runs)
+    result["simulation_20s"] = bench_simulation(args.runs)
+    result["floor_after"] = stall_floor()
+    f = result["floor"]
+    print(f"stall floor: {f['stall_pct']:.2f} % of a busy loop lost, {f['stalls_over_100us_per_s']:.1f} stalls > 100 us per second")
+    p = result["plant_sync_us"]
+    print(f"plant sync (RK4 + drives + encoders), per call: p50 {p['p50']:.2f} us  p99 {p['p99']:.2f}  p99.9 {p['p999']:.2f}  max {p['max']:.0f}")
+    for k, v in result["control"].items():
+        u, q = v["update_us"], v["post_us"]
+        print(f"{k} update: p50 {u['p50']:.2f} us  p99 {u['p99']:.2f}   post (FK + criteria): p50 {q['p50']:.2f} us  p99 {q['p99']:.2f}")
+    t = result["trajectory"]["table2_20s_at_10khz_s"]
+    print(f"trajectory precomputation (Table 2, 20 s at 10 kHz, one period tabulated): median {t['median'] * 1e3:.1f} ms")
+    for k, v in result["simulation_20s"].items():
+        print(f"{k} 20 s in-process simulation: wall median {v['wall_s_median']:.2f} s (min {v['wall_s_min']:.2f}, max {v['wall_s_max']:.2f}), {v['realtime_factor_median']:.1f}x real time")
+    g = result["floor_after"]
+    print(f"stall floor after: {g['stall_pct']:.2f} %, {g['stalls_over_100us_per_s']:.1f} stalls > 100 us per second")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(result, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
