@@ -1,0 +1,300 @@
+"""The telemetry publisher process: drains the shared-memory ring and puts batches to Zenoh.
+
+Started by :class:`rt_controller.telemetry.publisher.TelemetryPublisher` as
+``python -m rt_controller.telemetry.publisher_process <spec-json>``. It runs in its own
+process (own GIL, own core time, niced) so that nothing it does, Zenoh included, can hold
+the control loop's interpreter lock. It exits when the controller marks the ring closed
+(after publishing the last rows and a final run header with ``"state": "ended"``), or when
+the controller process disappears.
+
+Failures are reported, never raised at the loop: a Zenoh session that cannot open sets the
+ring status to *failed* with the message and exits (the loop then sees a full ring and
+counts drops); a put that fails is counted and logged once.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import mmap
+import os
+import signal
+import sys
+import time
+
+import numpy as np
+
+from rt_controller.telemetry import ring as R
+from rt_controller.telemetry.config import make_zenoh_config
+from rt_controller.telemetry.wire import (
+    HEADER_SIZE,
+    dtype_from_schema,
+    encode_meta,
+    meta_key,
+    pack_header,
+    schema_hash,
+    telemetry_key,
+)
+
+log = logging.getLogger("edcal.telemetry.publisher")
+
+_stop_requested = False
+
+
+def _on_term(_signum, _frame) -> None:
+    global _stop_requested
+    _stop_requested = True
+
+
+def _die_with_parent() -> None:
+    """Ask the kernel for SIGTERM when the controller dies (Linux prctl PR_SET_PDEATHSIG)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+
+
+def _attach(name: str):
+    """Map the controller's shared block without registering it with a resource tracker
+    (the controller owns and unlinks it)."""
+    path = f"/dev/shm/{name}"
+    if os.path.isdir("/dev/shm"):
+        fd = os.open(path, os.O_RDWR)
+        try:
+            return mmap.mmap(fd, os.fstat(fd).st_size)
+        finally:
+            os.close(fd)
+    from multiprocessing import resource_tracker, shared_memory
+
+    shm = shared_memory.SharedMemory(name=name)
+    resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001 - see docstring
+    return shm.buf
+
+
+def _lower_priority(nice: int, cpus: list[int]) -> None:
+    try:
+        if nice:
+            os.nice(nice)
+    except OSError:
+        pass
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+        except (OSError, AttributeError, ValueError):
+            # Some of them may be outside our cpuset: keep those that are allowed.
+            allowed = []
+            for c in cpus:
+                try:
+                    os.sched_setaffinity(0, {c})
+                    allowed.append(c)
+                except (OSError, ValueError):
+                    pass
+            try:
+                if allowed:
+                    os.sched_setaffinity(0, set(allowed))
+                else:
+                    log.warning("telemetry publisher: none of CPUs %s can be used; running where started", cpus)
+            except (OSError, ValueError) as exc:
+                log.warning("telemetry publisher: cannot set CPU affinity %s: %s", cpus, exc)
+
+
+class _Publisher:
+    def __init__(self, spec: dict, reader: R.RingReader):
+        self.spec = spec
+        self.cfg = spec["config"]
+        self.reader = reader
+        self.dtype = reader.dtype
+        self.meta = dict(spec["meta"])
+        self.run_id = int(spec["run_id"])
+        self.schema = schema_hash(self.dtype)
+        self.batch_rows = int(self.cfg["batch_rows"])
+        rs = self.dtype.itemsize
+        self.buf = bytearray(HEADER_SIZE + self.batch_rows * rs)
+        self.rows = np.ndarray((self.batch_rows,), dtype=self.dtype, buffer=memoryview(self.buf)[HEADER_SIZE:])
+        self.batch_seq = 0
+        self.published_rows = 0
+        self.errors = 0
+        self.last_cycle = None
+        self._put_error_logged = False
+        self.session = None
+
+    # -- zenoh -------------------------------------------------------------------------
+    def open(self) -> None:
+        import zenoh
+
+        robot = self.meta["robot"]
+        self.session = zenoh.open(make_zenoh_config(listen=self.cfg["listen"], connect=self.cfg["connect"]))
+        # BLOCK: a slow subscriber back-pressures this process, never the loop (the ring
+        # absorbs it, and overflow is counted there), instead of Zenoh silently dropping.
+        self.pub = self.session.declare_publisher(
+            telemetry_key(robot),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self.meta_pub = self.session.declare_publisher(meta_key(robot), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.queryable = self.session.declare_queryable(meta_key(robot), self._answer_meta)
+
+    def _answer_meta(self, query) -> None:
+        try:
+            query.reply(query.key_expr, encode_meta(self.current_meta()))
+        except Exception as exc:  # a late query after close, a vanished querier
+            log.debug("meta query not answered: %s", exc)
+
+    def current_meta(self, state: str = "running") -> dict:
+        m = dict(self.meta)
+        m.update(
+            state=state,
+            batches_published=self.batch_seq,
+            rows_published=self.published_rows,
+            rows_dropped=self.reader.dropped,
+            publish_errors=self.errors,
+            last_cycle=self.last_cycle,
+            last_batch_seq=self.batch_seq - 1 if self.batch_seq else None,
+        )
+        return m
+
+    def put_meta(self, state: str = "running") -> None:
+        try:
+            self.meta_pub.put(encode_meta(self.current_meta(state)))
+        except Exception as exc:
+            self._count_error(f"telemetry publisher: run header put failed: {exc}")
+
+    def _count_error(self, message: str) -> None:
+        self.errors += 1
+        self.reader.set(R.ERRORS, self.errors)
+        if not self._put_error_logged:
+            self._put_error_logged = True
+            self.reader.set_error(message)
+            log.error("%s (further errors are only counted)", message)
+
+    def send_batch(self, max_rows: int) -> int:
+        n = self.reader.read_into(self.rows, min(max_rows, self.batch_rows))
+        if n == 0:
+            return 0
+        first = int(self.rows[0]["cycle"])
+        pack_header(
+            self.buf,
+            schema=self.schema,
+            run_id=self.run_id,
+            batch_seq=self.batch_seq,
+            first_cycle=first,
+            count=n,
+            row_size=self.dtype.itemsize,
+            ring_dropped=self.reader.dropped,
+        )
+        self.last_cycle = int(self.rows[n - 1]["cycle"])
+        payload = bytes(memoryview(self.buf)[: HEADER_SIZE + n * self.dtype.itemsize])
+        # The sequence number advances even if the put fails, so a subscriber sees the gap.
+        self.batch_seq += 1
+        try:
+            self.pub.put(payload)
+        except Exception as exc:
+            self._count_error(f"telemetry publisher: batch put failed: {exc}")
+        else:
+            self.published_rows += n
+            self.reader.set(R.PUBLISHED_ROWS, self.published_rows)
+        self.reader.set(R.PUBLISHED_BATCHES, self.batch_seq)
+        return n
+
+    def run(self, parent_pid: int) -> None:
+        cfg = self.cfg
+        poll = float(cfg["poll_interval_s"])
+        flush_after = float(cfg["flush_interval_s"])
+        meta_every = float(cfg["meta_interval_s"])
+        self.put_meta()
+        hold = float(cfg["hold_until_subscriber_s"])
+        if hold > 0:
+            deadline = time.monotonic() + hold
+            # Not cut short by the controller closing: a short run must still wait for the
+            # subscriber it was told to wait for (close() allows for this hold).
+            while not self.pub.matching_status.matching and time.monotonic() < deadline:
+                if _stop_requested or os.getppid() != parent_pid:
+                    break
+                time.sleep(0.005)
+        next_meta = time.monotonic() + meta_every
+        next_match_check = 0.0
+        matched = False
+        pending_since = None
+        while True:
+            now = time.monotonic()
+            self.reader.set(R.HEARTBEAT, time.monotonic_ns())
+            if now >= next_match_check:
+                # A subscriber that just appeared gets the run header now, not at the next period.
+                was, matched = matched, bool(self.pub.matching_status.matching)
+                self.reader.set(R.MATCHED, 1 if matched else 0)
+                if matched and not was:
+                    self.put_meta()
+                next_match_check = now + 0.05
+            closing = self.reader.closing or _stop_requested or os.getppid() != parent_pid
+            while self.reader.available() >= self.batch_rows:
+                self.send_batch(self.batch_rows)
+                pending_since = None
+            avail = self.reader.available()
+            if avail:
+                if pending_since is None:
+                    pending_since = now
+                if closing or now - pending_since >= flush_after:
+                    self.send_batch(avail)
+                    pending_since = None
+            if now >= next_meta:
+                self.put_meta()
+                next_meta = now + meta_every
+            if closing and self.reader.available() == 0:
+                break
+            time.sleep(poll)
+        self.put_meta("ended")
+
+    def close(self) -> None:
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception as exc:
+                log.debug("zenoh session close: %s", exc)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    signal.signal(signal.SIGTERM, _on_term)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the controller, which closes us
+    _die_with_parent()
+    spec = json.loads(argv[0])
+    parent_pid = int(spec["parent_pid"])
+    if os.getppid() != parent_pid:
+        return 1
+    _lower_priority(int(spec["config"]["publisher_nice"]), list(spec["config"]["publisher_cpus"]))
+    dtype = dtype_from_schema(spec["schema"])
+    try:
+        block = _attach(spec["shm"])
+    except OSError as exc:  # the controller closed before we got here
+        log.error("telemetry publisher: cannot map the ring %s: %s", spec["shm"], exc)
+        return 4
+    reader = R.RingReader(block, dtype)
+    reader.set(R.PID, os.getpid())
+    reader.set(R.ATTACHED, 1)
+    pub = _Publisher(spec, reader)
+    try:
+        try:
+            pub.open()
+        except Exception as exc:  # zenoh cannot open: say why, once, and get out of the way
+            msg = f"telemetry publisher: zenoh session could not open: {exc}"
+            reader.set_error(msg)
+            reader.set(R.ERRORS, 1)
+            reader.set(R.STATUS, R.STATUS_FAILED)
+            log.error("%s", msg)
+            return 3
+        reader.set(R.STATUS, R.STATUS_READY)
+        pub.run(parent_pid)
+        reader.set(R.STATUS, R.STATUS_EXITED)
+        return 0
+    finally:
+        pub.close()
+        pub.rows = None
+        reader.release()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
