@@ -62,6 +62,7 @@ def test_recording_passes_rerun_verify_and_has_the_documented_entities(tmp_path)
         assert rows.get(p) == 2000, p
     for p in S.LUMPED_ENTITIES:
         assert rows.get(p, 0) >= 2
+    assert RrdReader(path).blueprints(), "the paper-style blueprint is stored with the recording"
 
 
 def test_derived_error_entities_are_pose_minus_desired_in_mm_and_deg(tmp_path):

@@ -188,3 +188,21 @@ def test_block_push_stores_what_fits():
     assert w.push_rows(_rows(5, first=5)) == 3
     out = empty_records(8)
     assert r.read_into(out, 8) == 8 and list(out["cycle"]) == list(range(8))
+
+
+def test_command_line_overrides_of_the_publisher_config():
+    import argparse
+
+    from rt_controller.telemetry.config import add_publisher_arguments, apply_publisher_arguments
+
+    p = argparse.ArgumentParser()
+    add_publisher_arguments(p)
+    base = TelemetryConfig()
+    cfg = apply_publisher_arguments(base, p.parse_args(["--telemetry-listen", "unixsock-stream//tmp/a.sock"]))
+    assert cfg.listen == ("unixsock-stream//tmp/a.sock",) and cfg.connect == ()
+    cfg = apply_publisher_arguments(base, p.parse_args(["--telemetry-connect", "tcp/127.0.0.1:7447"]))
+    assert cfg.listen == () and cfg.connect == ("tcp/127.0.0.1:7447",)
+    assert apply_publisher_arguments(base, p.parse_args(["--no-telemetry"])).enabled is False
+    assert apply_publisher_arguments(base, p.parse_args([])) == base
+    with pytest.raises(ConfigError, match="not a Zenoh endpoint"):
+        apply_publisher_arguments(base, p.parse_args(["--telemetry-listen", "7461"]))

@@ -231,3 +231,34 @@ class BridgeEndpoints:
     def from_args(cls, connect: Sequence[str] | None, listen: Sequence[str] | None = None) -> "BridgeEndpoints":
         return cls(connect=tuple(connect) if connect else (() if listen else (DEFAULT_ENDPOINT,)),
                    listen=tuple(listen or ()))
+
+
+def add_publisher_arguments(parser) -> None:
+    """``--telemetry-listen``, ``--telemetry-connect``, ``--telemetry-robot``, ``--no-telemetry``
+    for a command that runs the controller (``edcal run``); see :func:`apply_publisher_arguments`."""
+    g = parser.add_argument_group("telemetry (Zenoh)")
+    g.add_argument("--telemetry-listen", action="append", metavar="E",
+                   help=f"Zenoh endpoint the telemetry publisher listens on, repeatable (default {DEFAULT_ENDPOINT})")
+    g.add_argument("--telemetry-connect", action="append", metavar="E",
+                   help="Zenoh endpoint the telemetry publisher connects to (e.g. a router), repeatable")
+    g.add_argument("--telemetry-robot", metavar="NAME", help="robot name in the key expressions edcal/<NAME>/...")
+    g.add_argument("--no-telemetry", action="store_true", help="do not publish telemetry")
+
+
+def apply_publisher_arguments(config: TelemetryConfig, args) -> TelemetryConfig:
+    """``config`` (from the TOML table) with the command-line overrides of
+    :func:`add_publisher_arguments` applied and validated."""
+    table = config.to_dict()
+    if getattr(args, "telemetry_listen", None):
+        table["listen"] = list(args.telemetry_listen)
+        if not getattr(args, "telemetry_connect", None):
+            table["connect"] = []
+    if getattr(args, "telemetry_connect", None):
+        table["connect"] = list(args.telemetry_connect)
+        if not getattr(args, "telemetry_listen", None):
+            table["listen"] = []
+    if getattr(args, "telemetry_robot", None):
+        table["robot"] = args.telemetry_robot
+    if getattr(args, "no_telemetry", False):
+        table["enabled"] = False
+    return TelemetryConfig.from_mapping(table, where="telemetry options")
