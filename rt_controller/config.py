@@ -109,6 +109,20 @@ _SECTIONS: dict[str, tuple[str, ...]] = {
 }
 
 
+#: Sections other modules validate: [telemetry] (rt_controller.telemetry.config.TelemetryConfig).
+OPTIONAL_SECTIONS = ("telemetry",)
+
+
+def load_section(name: str, path: str | Path | None = None) -> dict | None:
+    """The raw table ``[name]`` of a controller configuration file (None if absent)."""
+    p = Path(path) if path is not None else default_config_path()
+    data = load_toml(p, "controller configuration", "give the path of a TOML file with --controller-config")
+    table = data.get(name)
+    if table is not None and not isinstance(table, dict):
+        raise ConfigError(f"controller configuration {p}: [{name}] must be a table")
+    return table
+
+
 def load_controller_config(kind: str, path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> ControllerConfig:
     """Load the configuration of law ``kind`` from ``path`` (default: the shipped file).
 
@@ -128,8 +142,8 @@ def config_from_dict(kind: str, data: dict[str, Any], origin: str = "<dict>", ov
     raw: dict[str, Any] = {}
     sources: dict[str, str] = {}
     for key in data:
-        if key not in _SECTIONS:
-            problems.append(f"[{key}]: unknown section{suggest(key, _SECTIONS)}")
+        if key not in _SECTIONS and key not in OPTIONAL_SECTIONS:
+            problems.append(f"[{key}]: unknown section{suggest(key, list(_SECTIONS) + list(OPTIONAL_SECTIONS))}")
     for section, keys in _SECTIONS.items():
         table = data.get(section)
         if table is None:

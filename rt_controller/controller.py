@@ -53,9 +53,22 @@ class Controller:
             self.bad_steps += 1
         return status
 
-    def post(self, ri: int = 0) -> int:
-        """After the command left: FK pose into the record, running criteria."""
-        return tracking.post_step(self.geo, self.records, ri, self.metrics, self._work)
+    def post(self, ri: int = 0, metrics: np.ndarray | None = None) -> int:
+        """After the command left: FK pose into the record, running criteria (into
+        ``metrics``, default the controller's own)."""
+        return tracking.post_step(self.geo, self.records, ri, self.metrics if metrics is None else metrics, self._work)
+
+    def enter_hold(self, k: int) -> None:
+        """From now on, hold the desired position of cycle ``k`` at rest: the desired table
+        becomes that single row with zero velocity and no feed-forward (a controlled stop from
+        anywhere on the trajectory, prepared in microseconds)."""
+        from rt_controller.desired_terms import D_FF, D_QD_DOT, D_R, D_YU
+
+        row = self.desired[k % self.desired.shape[0]].copy()
+        row[D_QD_DOT : D_QD_DOT + 4] = 0.0
+        row[D_FF : D_FF + 4] = 0.0
+        row[D_YU:D_R] = 0.0
+        self.desired = row.reshape(1, -1)
 
     def results(self) -> dict:
         out = tracking.summarize(self.metrics)

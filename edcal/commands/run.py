@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import os
+import sys
+import time
 
 from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
 from edcal.commands.simulate import progress_bar, results_table
 from edcal.runs import DEFAULT_DURATION_S, write_json
 from rt_controller.config import CONTROLLERS
+from rt_controller.realtime import POLICIES
 
 
 def register(sub) -> None:
@@ -15,8 +19,10 @@ def register(sub) -> None:
         "run",
         help="run a controller against CiA 402 drives on a CAN bus (emulated or real)",
         description=(
-            "Finds the four drives, configures them over SDO, enables them, tracks the scenario's "
-            "trajectory, ramps down and disables them, and reports the paper's criteria. "
+            "Finds the four drives, configures them over SDO, enables them, moves smoothly to the "
+            "start of the trajectory, tracks the scenario, ramps the torque down, disables the "
+            "drives and reports the paper's criteria (and, in real time, the loop's timing). "
+            "Ctrl-C or SIGTERM at any moment stops safely and still writes the results. "
             "--interface/--channel mean what they mean to python-can (uvcan/NAME for the "
             "user-space bus of `edcal emulate`, socketcan/can0 for a real bus)."
         ),
@@ -27,36 +33,139 @@ def register(sub) -> None:
     p.add_argument("--scenario", choices=("nominal", "payload"), default="nominal", help="what the robot carries (reported lumped values)")
     p.add_argument("--duration", type=positive_float, default=DEFAULT_DURATION_S, metavar="S", help="seconds of trajectory (default: 20)")
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate (default: the configuration's, 10 kHz)")
-    p.add_argument("--lockstep", action="store_true", help="lock-step: each cycle waits for the feedback (deterministic; the emulator must run with --lockstep)")
+    p.add_argument("--lockstep", action="store_true", help="lock-step: each cycle waits for the feedback, no deadlines (deterministic; the emulator must run with --lockstep)")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-' for stdout)")
     add_robot_argument(p)
     add_controller_config_argument(p)
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    rt = p.add_argument_group("real time")
+    rt.add_argument("--cpu", type=int, metavar="N", help="pin the controller to CPU N")
+    rt.add_argument("--rt-priority", type=int, metavar="P", help="SCHED_FIFO priority (only with RT throttling off; see edcal doctor)")
+    rt.add_argument("--overrun-policy", choices=POLICIES, default="skip", help="after an overrun: skip to the next deadline (default) or catch up")
+    rt.add_argument("--max-missing-feedback", type=int, default=10, metavar="N", help="stop after N cycles in a row without complete feedback (default 10)")
+    rt.add_argument("--ramp", type=positive_float, default=0.2, metavar="S", help="torque ramp-down at the end or on a stop (default 0.2 s)")
+    from rt_controller.telemetry.config import add_publisher_arguments
+
+    add_publisher_arguments(p)
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--progress-lines", action="store_true", help="print progress as 'progress DONE TOTAL' lines on stdout (for a supervising program)")
     p.set_defaults(func=run)
+
+
+class _Telemetry:
+    """The loop's view of the publisher: the ring it writes into and one push per cycle."""
+
+    def __init__(self, publisher, rows: int = 4096):
+        from rt_controller.telemetry.record import empty_records
+
+        self.publisher = publisher
+        self.records = empty_records(rows)
+        push = publisher.push
+        records = self.records
+        self.commit = lambda _cycle, ri: push(records, ri)
+
+
+def start_telemetry(args, meta: dict):
+    from rt_controller.config import load_section
+    from rt_controller.telemetry.config import TelemetryConfig, apply_publisher_arguments
+    from rt_controller.telemetry.publisher import TelemetryPublisher
+
+    config = apply_publisher_arguments(TelemetryConfig.from_mapping(load_section("telemetry", args.controller_config)), args)
+    if not config.enabled:
+        return None
+    return TelemetryPublisher.start(config, meta=meta)
 
 
 def run(args: argparse.Namespace) -> int:
     from edcal.bus_run import run_over_bus
+    from edcal.runs import prepare_run
 
+    # Validate everything (and learn the lumped values for the run header) before anything moves.
+    probe = prepare_run(args.controller, args.scenario, args.duration, args.robot, args.controller_config, args.rate, keep_records=False)
+    meta = {
+        "controller": args.controller,
+        "scenario": args.scenario,
+        "rate_hz": probe.config.rate_hz,
+        "theta_lumped": [float(x) for x in probe.desc.lumped_theta(args.scenario)],
+        "description": probe.desc.name,
+        "mode": "lockstep" if args.lockstep else "realtime",
+    }
+    publisher = start_telemetry(args, meta)
+    telemetry = _Telemetry(publisher) if publisher is not None else None
     quiet = args.quiet or args.json == "-"
-    with progress_bar(quiet) as bar:
-        task = bar.add_task(f"{args.controller} over {args.interface}/{args.channel}", total=None)
-        result = run_over_bus(
-            interface=args.interface,
-            channel=args.channel,
-            controller=args.controller,
-            scenario=args.scenario,
-            duration_s=args.duration,
-            robot=args.robot,
-            controller_config=args.controller_config,
-            rate_hz=args.rate,
-            lockstep=args.lockstep,
-            progress=lambda done, total: bar.update(task, completed=done, total=total),
-        )
+    from rt_controller.lifecycle import LifecycleOptions
+
+    options = LifecycleOptions(overrun_policy=args.overrun_policy, max_missing_feedback=args.max_missing_feedback, ramp_s=args.ramp)
+    kwargs = dict(
+        interface=args.interface,
+        channel=args.channel,
+        controller=args.controller,
+        scenario=args.scenario,
+        duration_s=args.duration,
+        robot=args.robot,
+        controller_config=args.controller_config,
+        rate_hz=args.rate,
+        lockstep=args.lockstep,
+        cpu=args.cpu,
+        rt_priority=args.rt_priority,
+        options=options,
+        telemetry=telemetry,
+    )
+    try:
+        if args.progress_lines:
+            out = sys.stdout.fileno()
+            result = run_over_bus(progress=lambda done, total: os.write(out, b"progress %d %d\n" % (done, total)), **kwargs)
+        elif args.lockstep and not quiet:
+            with progress_bar(quiet) as bar:
+                task = bar.add_task(f"{args.controller} over {args.interface}/{args.channel}", total=None)
+                result = run_over_bus(progress=lambda done, total: bar.update(task, completed=done, total=total), **kwargs)
+        else:
+            # real time: no progress thread in this process (it would take the GIL from the loop);
+            # a short line once a second
+            err = sys.stderr.fileno()
+            t0 = [time.monotonic()]
+
+            def line(done, total):
+                if not quiet and time.monotonic() - t0[0] >= 1.0:
+                    t0[0] = time.monotonic()
+                    os.write(err, b"\r%s %5.1f %%  " % (args.controller.encode(), 100.0 * done / max(total, 1)))
+
+            result = run_over_bus(progress=line, **kwargs)
+            if not quiet:
+                os.write(err, b"\r" + b" " * 30 + b"\r")
+    finally:
+        if publisher is not None:
+            stats = publisher.close()
+    if publisher is not None:
+        result["telemetry"] = stats.to_dict()
     if args.json:
         write_json(args.json, result)
-    if args.json != "-":
-        c = console()
-        c.print(results_table({args.controller: result}, f"{args.scenario} scenario over {args.interface}/{args.channel}", result["theta_lumped"]))
-        c.print(f"{result['cycles']} cycles at {result['rate_hz']:.0f} Hz in {result['wall_s']:.2f} s wall; stop: {result['stop_reason']}")
+    if args.json != "-" and not args.progress_lines:
+        print_result(result, args)
     return 0 if result["stable"] else 1
+
+
+def print_result(result: dict, args) -> None:
+    c = console()
+    c.print(results_table({args.controller: result}, f"{args.scenario} scenario over {args.interface}/{args.channel} ({result['mode']})", result["theta_lumped"]))
+    c.print(f"{result['cycles']} cycles tracked in {result['wall_s']:.2f} s wall; stop: {result['stop_reason']}; drives disabled: {result['drives_disabled']}")
+    if result["mode"] == "realtime":
+        print_timing(c, result)
+    for e in result.get("errors", []):
+        c.print(f"error: {e}")
+
+
+def print_timing(c, result: dict) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"loop timing at {result['target_rate_hz']:.0f} Hz (achieved {result['rate_hz']:.0f} Hz)", show_edge=False)
+    t.add_column("[us]")
+    for col in ("p50", "p99", "p99.9", "max"):
+        t.add_column(col, justify="right")
+    for key, label in (("period_us", "period"), ("compute_us", "compute"), ("feedback_latency_us", "SYNC -> feedback"), ("latency_us", "SYNC -> command")):
+        v = result[key]
+        t.add_row(label, f"{v['p50']:.1f}", f"{v['p99']:.1f}", f"{v['p999']:.1f}", f"{v['max']:.0f}")
+    c.print(t)
+    c.print(
+        f"deadline misses {result['deadline_miss_pct']:.3f} % ({result['missed_deadlines']} skipped, {result['overruns']} overruns "
+        f"of {result['cycles_due']} cycles); feedback missing in {result['feedback_missing']} cycles"
+    )

@@ -89,6 +89,17 @@ class CanHardware(HardwareInterface):
         self.scaling.to_joint(m.position_counts, m.velocity_counts_per_s, self.q, self.q_dot)
         return self.q, self.q_dot
 
+    def held(self):
+        """The last feedback received (after a FeedbackTimeout: the joints that answered are
+        fresh, the others keep their previous values)."""
+        m = self.master
+        self.scaling.to_joint(m.position_counts, m.velocity_counts_per_s, self.q, self.q_dot)
+        return self.q, self.q_dot
+
+    def enter_cyclic(self, feedback_timeout_s: float) -> None:
+        """Switch to the cyclic deadline (after the slow configuration and enable steps)."""
+        self.master.feedback_timeout_s = feedback_timeout_s
+
     def write(self, torque_nm) -> None:
         self.scaling.to_wire(torque_nm, self.torque_unm)
         self.master.write(self.torque_unm)

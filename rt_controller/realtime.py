@@ -1,0 +1,278 @@
+"""The periodic real-time loop: keeps the control rate against the monotonic clock, with no
+drift, and accounts for every cycle.
+
+Cycle k is due at t0 + k T (absolute deadlines: a late cycle never shifts the ones after it).
+The loop waits for the deadline by spinning on the clock (a sleep here overshoots by 30-180 us,
+more than the whole period: DESIGN section 5), sends SYNC and collects the feedback
+(``hw.read``), runs the law, sends the command (``hw.write``), then does the work that is not
+on the command's path (FK, criteria, telemetry).
+
+Overruns, as ros2_control handles them: a cycle that ends after the next deadline is an
+overrun, counted; with the ``skip`` policy (default) the loop resumes at the next deadline
+still ahead and the skipped cycles are counted as missed (the trajectory index follows time,
+so the robot stays on schedule); with ``catch_up`` it runs the late cycles back to back. A
+warning is printed at most once a second.
+
+Missing feedback (a lost TPDO, a late drive): the cycle goes on with the last values received
+for the joints that did not answer, and is counted; after ``max_missing_feedback`` cycles in a
+row the loop stops (a controlled stop by the caller).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from numba import njit
+
+from drivers.cia402.errors import DriveError, FeedbackTimeout
+from rt_controller import laws
+
+POLICIES = ("skip", "catch_up")
+
+
+@njit(cache=True)
+def stamp_timing(records, ri, period_us, compute_us, latency_us):
+    rec = records[ri]
+    rec.period_us = period_us
+    rec.compute_us = compute_us
+    rec.latency_us = latency_us
+
+
+@njit(cache=True)
+def scale_torque(torque, scale):
+    for i in range(torque.shape[0]):
+        torque[i] *= scale
+
+
+class CycleStats:
+    """Per-cycle timing in preallocated arrays (the last ``capacity`` cycles) and counters."""
+
+    def __init__(self, capacity: int):
+        self.capacity = max(int(capacity), 1)
+        self.period_ns = np.zeros(self.capacity, dtype=np.int64)  # SYNC k-1 -> SYNC k
+        self.compute_ns = np.zeros(self.capacity, dtype=np.int64)  # feedback complete -> command computed
+        self.feedback_ns = np.zeros(self.capacity, dtype=np.int64)  # SYNC sent -> feedback complete
+        self.command_ns = np.zeros(self.capacity, dtype=np.int64)  # SYNC sent -> command sent
+        self.n = 0
+        self.cycles_due = 0  # deadlines that passed (run + missed)
+        self.missed_deadlines = 0  # cycles that could not start on time and were skipped
+        self.overruns = 0  # cycles whose work ran past the next deadline
+        self.late_starts = 0  # cycles started more than half a period late
+        self.feedback_missing = 0
+        self.max_consecutive_missing = 0
+
+    def add(self, period_ns: int, compute_ns: int, feedback_ns: int, command_ns: int) -> None:
+        i = self.n % self.capacity
+        self.period_ns[i] = period_ns
+        self.compute_ns[i] = compute_ns
+        self.feedback_ns[i] = feedback_ns
+        self.command_ns[i] = command_ns
+        self.n += 1
+
+    @staticmethod
+    def _percentiles(ns: np.ndarray) -> dict:
+        if ns.size == 0:
+            return {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0}
+        us = ns / 1e3
+        p50, p99, p999 = np.percentile(us, [50, 99, 99.9])
+        return {"p50": float(p50), "p99": float(p99), "p999": float(p999), "max": float(us.max())}
+
+    def summary(self, rate_hz: float, wall_s: float) -> dict:
+        m = min(self.n, self.capacity)
+        period = self.period_ns[:m][1:] if m > 1 else self.period_ns[:0]
+        due = max(self.cycles_due, 1)
+        return {
+            "rate_hz": self.n / wall_s if wall_s > 0 else 0.0,
+            "target_rate_hz": rate_hz,
+            "cycles_run": self.n,
+            "cycles_due": self.cycles_due,
+            "deadline_miss_pct": 100.0 * (self.missed_deadlines + self.overruns) / due,
+            "missed_deadlines": self.missed_deadlines,
+            "overruns": self.overruns,
+            "late_starts": self.late_starts,
+            "feedback_missing": self.feedback_missing,
+            "max_consecutive_feedback_missing": self.max_consecutive_missing,
+            "period_us": self._percentiles(period),
+            "compute_us": self._percentiles(self.compute_ns[:m]),
+            "feedback_latency_us": self._percentiles(self.feedback_ns[:m]),
+            "latency_us": self._percentiles(self.command_ns[:m]),
+        }
+
+
+@dataclass
+class Phase:
+    """A stretch of the run: a controller tracking its trajectory for ``n_cycles`` (cycle k
+    of the phase uses desired row k), with an optional torque scale per cycle (the
+    ramp-down), accumulating its criteria into ``metrics`` (default: the controller's)."""
+
+    name: str
+    controller: object
+    n_cycles: int
+    torque_scale: Callable[[int], float] | None = None
+    metrics: np.ndarray | None = None
+
+
+@dataclass
+class LoopResult:
+    cycles: int = 0
+    wall_s: float = 0.0
+    stop_reason: str = "completed"
+    error: Exception | None = None
+    phase_cycles: dict = field(default_factory=dict)
+
+
+class RealtimeLoop:
+    """Runs phases on a hardware interface at ``rate_hz``."""
+
+    def __init__(
+        self,
+        hw,
+        rate_hz: float,
+        records: np.ndarray,
+        policy: str = "skip",
+        max_missing_feedback: int = 10,
+        stats_capacity: int = 6_000_000,
+        on_cycle: Callable[[int, int], None] | None = None,
+        warn: Callable[[str], None] | None = None,
+        clock_ns: Callable[[], int] = time.perf_counter_ns,
+    ):
+        if policy not in POLICIES:
+            raise ValueError(f"overrun policy {policy!r}: choose one of {', '.join(POLICIES)}")
+        if max_missing_feedback < 1:
+            raise ValueError("max_missing_feedback must be >= 1")
+        self.hw = hw
+        self.rate_hz = float(rate_hz)
+        self.period_ns = int(round(1e9 / rate_hz))
+        self.records = records
+        self.policy = policy
+        self.max_missing = max_missing_feedback
+        self.stats = CycleStats(stats_capacity)
+        self.on_cycle = on_cycle
+        self.warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
+        self.clock_ns = clock_ns
+        self.stop_request: str | None = None
+        self.due = 0  # deadlines so far, over every call of run()
+        self._last_warn_ns = 0
+        self._suppressed = 0
+        self._last_sync = 0
+
+    def request_stop(self, reason: str) -> None:
+        self.stop_request = reason
+
+    def _throttled_warning(self, now: int, text: str) -> None:
+        if now - self._last_warn_ns >= 1_000_000_000:
+            extra = f" ({self._suppressed} more since the last warning)" if self._suppressed else ""
+            self.warn(text + extra)
+            self._last_warn_ns = now
+            self._suppressed = 0
+        else:
+            self._suppressed += 1
+
+    def run(self, phases: list[Phase], realtime: bool = True) -> LoopResult:
+        """Run ``phases`` back to back. May be called again (e.g. for a stop ramp after an
+        interruption): deadlines restart two periods after the call, well inside the drives'
+        SYNC watchdog (10 periods)."""
+        result = LoopResult()
+        hw = self.hw
+        records = self.records
+        n_rec = records.shape[0]
+        period = self.period_ns
+        clock = self.clock_ns
+        stats = self.stats
+        on_cycle = self.on_cycle
+        read = hw.read
+        write = hw.write
+        t_start = clock()
+        first_due = self.due
+        t0 = t_start + 2 * period
+        due = self.due
+        consecutive_missing = 0
+        name, done = "", 0
+        try:
+            for phase in phases:
+                ctrl = phase.controller
+                update, post, torque = ctrl.update, ctrl.post, ctrl.torque
+                scale_of = phase.torque_scale
+                metrics = ctrl.metrics if phase.metrics is None else phase.metrics
+                k = 0
+                name, done = phase.name, 0
+                deadline = 0
+                while k < phase.n_cycles:
+                    if self.stop_request is not None:
+                        result.stop_reason = self.stop_request
+                        return result
+                    if realtime:
+                        deadline = t0 + (due - first_due) * period
+                        now = clock()
+                        if now > deadline + period and self.policy == "skip":
+                            # this cycle cannot start on time: skip to the next deadline ahead
+                            behind = (now - deadline) // period
+                            due += behind
+                            k += behind
+                            stats.missed_deadlines += behind
+                            self._throttled_warning(now, f"control loop {behind} cycle(s) behind: skipped them")
+                            if k >= phase.n_cycles:
+                                break
+                            deadline = t0 + (due - first_due) * period
+                        while clock() < deadline:
+                            pass
+                    t_sync = clock()
+                    try:
+                        q, q_dot = read()
+                        consecutive_missing = 0
+                    except FeedbackTimeout:
+                        stats.feedback_missing += 1
+                        consecutive_missing += 1
+                        if consecutive_missing > stats.max_consecutive_missing:
+                            stats.max_consecutive_missing = consecutive_missing
+                        if consecutive_missing >= self.max_missing:
+                            result.stop_reason = f"feedback missing for {consecutive_missing} cycles in a row"
+                            return result
+                        q, q_dot = hw.held()
+                    t_fb = clock()
+                    ri = due % n_rec
+                    status = update(k, q, q_dot, ri)
+                    if scale_of is not None:
+                        scale_torque(torque, scale_of(k))
+                    t_cmp = clock()
+                    write(torque)
+                    t_cmd = clock()
+                    post(ri, metrics)
+                    if status == laws.STEP_BAD_COMMAND:
+                        result.stop_reason = "the control law produced a non-finite torque"
+                        return result
+                    per = t_sync - self._last_sync if self._last_sync else 0
+                    self._last_sync = t_sync
+                    stats.add(per, t_cmp - t_fb, t_fb - t_sync, t_cmd - t_sync)
+                    stamp_timing(records, ri, per / 1e3, (t_cmp - t_fb) / 1e3, (t_cmd - t_sync) / 1e3)
+                    if on_cycle is not None:
+                        on_cycle(due, ri)
+                    due += 1
+                    k += 1
+                    done += 1
+                    result.cycles += 1
+                    if realtime:
+                        end = clock()
+                        if end > t0 + (due - first_due) * period:
+                            stats.overruns += 1
+                            if end - t_sync > 2 * period:
+                                self._throttled_warning(end, f"cycle took {(end - t_sync) / 1e3:.0f} us (period {period / 1e3:.0f} us)")
+                        if t_sync - deadline > period // 2:
+                            stats.late_starts += 1
+                result.phase_cycles[name] = result.phase_cycles.get(name, 0) + done
+                done = 0
+        except DriveError as exc:
+            result.error = exc
+            result.stop_reason = f"{type(exc).__name__}: {exc}"
+        finally:
+            if done:
+                result.phase_cycles[name] = result.phase_cycles.get(name, 0) + done
+            self.due = due
+            stats.cycles_due = due
+            result.wall_s = (clock() - t_start) / 1e9
+        return result
