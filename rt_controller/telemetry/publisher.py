@@ -214,6 +214,7 @@ class SharedBlock:
                 os.close(fd)
             self._path = path
             self.buf = memoryview(self._mmap)
+            self._prefault(size)
         else:  # pragma: no cover - non-Linux
             from multiprocessing import shared_memory
 
@@ -221,6 +222,14 @@ class SharedBlock:
             self.name = self._shm.name
             self._mmap = None
             self.buf = self._shm.buf
+
+    def _prefault(self, size: int) -> None:
+        """Touch every page now: a first write to a fresh shared page is a page fault
+        (~1-30 us here), which would otherwise hit the loop every ~10 rows of the first lap."""
+        chunk = bytes(1 << 20)
+        for off in range(0, size, len(chunk)):
+            n = min(len(chunk), size - off)
+            self.buf[off : off + n] = chunk[:n]
 
     def unlink(self) -> None:
         if self._path is not None:
@@ -330,12 +339,15 @@ class TelemetryPublisher:
             "meta": self.meta,
         }
         try:
+            # The spec goes through stdin (not argv): it is a few kB and need not show in `ps`.
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "rt_controller.telemetry.publisher_process", json.dumps(spec)],
-                stdin=subprocess.DEVNULL,
+                [sys.executable, "-m", "rt_controller.telemetry.publisher_process", "-"],
+                stdin=subprocess.PIPE,
                 stdout=subprocess.DEVNULL,
                 close_fds=True,
             )
+            self._proc.stdin.write(json.dumps(spec).encode())
+            self._proc.stdin.close()
         except OSError as exc:
             self._fail_start(f"telemetry: cannot start the publisher process: {exc}")
         self._finalizer = weakref.finalize(self, _cleanup, self._proc, self._shm)

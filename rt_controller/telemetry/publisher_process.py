@@ -1,8 +1,8 @@
 """The telemetry publisher process: drains the shared-memory ring and puts batches to Zenoh.
 
 Started by :class:`rt_controller.telemetry.publisher.TelemetryPublisher` as
-``python -m rt_controller.telemetry.publisher_process <spec-json>``. It runs in its own
-process (own GIL, own core time, niced) so that nothing it does, Zenoh included, can hold
+``python -m rt_controller.telemetry.publisher_process -`` with its spec (JSON) on stdin. It
+runs in its own process (own GIL, own core time, niced) so that nothing it does, Zenoh included, can hold
 the control loop's interpreter lock. It exits when the controller marks the ring closed
 (after publishing the last rows and a final run header with ``"state": "ended"``), or when
 the controller process disappears.
@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the controller, which closes us
     _die_with_parent()
-    spec = json.loads(argv[0])
+    spec = json.loads(sys.stdin.read() if not argv or argv[0] == "-" else argv[0])
     parent_pid = int(spec["parent_pid"])
     if os.getppid() != parent_pid:
         return 1
