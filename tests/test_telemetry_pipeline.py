@@ -354,3 +354,23 @@ def test_in_process_producer_can_wait_for_room_so_nothing_is_lost(endpoint, tmp_
     th.join(30)
     assert stats.dropped == 0 and stats.published == n
     assert out["result"].rows_written == n and not out["result"].loss.lost
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_publisher_process_moves_off_the_cpu_the_loop_pins_itself_to(endpoint):
+    from rt_controller.telemetry.config import available_cpus
+
+    cpus = sorted(os.sched_getaffinity(0))
+    if set(cpus) != available_cpus():
+        pytest.skip("the test process is already pinned to some CPUs")
+    pub = TelemetryPublisher.start({"listen": [endpoint]}, robot="t_aff", meta=META)
+    try:
+        assert os.sched_getaffinity(pub.pid) == set(cpus)  # nothing pinned yet: inherited
+        os.sched_setaffinity(0, {cpus[0]})  # the loop pins itself after starting telemetry
+        deadline = time.monotonic() + 10
+        while os.sched_getaffinity(pub.pid) != set(cpus[1:]) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert os.sched_getaffinity(pub.pid) == set(cpus[1:])
+    finally:
+        os.sched_setaffinity(0, set(cpus))
+        pub.close()

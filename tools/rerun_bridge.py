@@ -108,6 +108,7 @@ class LossAccounting:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["lost"] = self.lost
+        d["summary"] = self.summary()
         return d
 
     def summary(self) -> str:

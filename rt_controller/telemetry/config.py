@@ -20,8 +20,8 @@ TOML (all keys optional)::
     meta_interval_s = 1.0                 # run header period
     hold_until_subscriber_s = 0.0         # >0: do not publish before a subscriber matched (or this timeout)
     publisher_nice = 10                   # niceness of the publisher process (keeps it off the loop's back)
-    publisher_cpus = []                   # CPU affinity of the publisher process ([] = auto: when the
-                                          # controller is pinned, every other CPU; else inherit)
+    publisher_cpus = []                   # CPU affinity of the publisher process ([] = auto: every CPU
+                                          # no controller thread is pinned to, followed while running)
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import ipaddress
 import json
 import logging
 import math
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 
@@ -262,3 +263,46 @@ def apply_publisher_arguments(config: TelemetryConfig, args) -> TelemetryConfig:
     if getattr(args, "no_telemetry", False):
         table["enabled"] = False
     return TelemetryConfig.from_mapping(table, where="telemetry options")
+
+
+def _parse_cpu_list(text: str) -> set[int]:
+    cpus: set[int] = set()
+    for part in text.strip().split(","):
+        if not part:
+            continue
+        lo, _, hi = part.partition("-")
+        cpus.update(range(int(lo), int(hi or lo) + 1))
+    return cpus
+
+
+def available_cpus() -> set[int]:
+    """CPUs this process group may use at all: the online CPUs, narrowed to the cgroup's
+    cpuset when there is one (a container limited to some CPUs is not "pinned")."""
+    try:
+        cpus = _parse_cpu_list(open("/sys/devices/system/cpu/online").read())
+    except (OSError, ValueError):
+        cpus = set(range(os.cpu_count() or 1))
+    try:
+        lines = open("/proc/self/cgroup").read().splitlines()
+    except OSError:
+        lines = []
+    candidates = []  # (cgroup root, relative path, file name): v1 cpuset first, then v2
+    for line in lines:
+        _hid, controllers, rel = line.split(":", 2)
+        if "cpuset" in controllers.split(","):
+            candidates.append(("/sys/fs/cgroup/cpuset", rel, "cpuset.effective_cpus"))
+        elif controllers == "":
+            candidates.append(("/sys/fs/cgroup", rel, "cpuset.cpus.effective"))
+    for root, rel, name in candidates:
+        parts = [p for p in rel.strip().split("/") if p]
+        for depth in range(len(parts), -1, -1):
+            path = "/".join([root, *parts[:depth], name])
+            if os.path.exists(path):
+                try:
+                    eff = _parse_cpu_list(open(path).read())
+                except (OSError, ValueError):
+                    eff = set()
+                if eff & cpus:
+                    return cpus & eff
+                break
+    return cpus or set(range(os.cpu_count() or 1))

@@ -35,7 +35,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from rt_controller.telemetry import ring as R
-from rt_controller.telemetry.config import TelemetryConfig
+from rt_controller.telemetry.config import TelemetryConfig, available_cpus
 from rt_controller.telemetry.record import CYCLE_DTYPE
 from rt_controller.telemetry.wire import make_run_meta, schema_fields
 
@@ -174,14 +174,16 @@ class ArraySink:
 def publisher_cpus(config: TelemetryConfig) -> list[int]:
     """CPUs for the publisher process: ``config.publisher_cpus`` if set; otherwise, when the
     controller process is pinned to some CPUs, all the others (so the publisher never runs on
-    the loop's CPU); otherwise none (inherit)."""
+    the loop's CPU); otherwise none (inherit). With automatic placement the publisher process
+    also follows later pinning: every 0.5 s it moves off the CPUs any controller thread is
+    pinned to."""
     if config.publisher_cpus:
         return list(config.publisher_cpus)
     try:
         mine = os.sched_getaffinity(0)
     except AttributeError:  # not Linux
         return []
-    every = set(range(os.cpu_count() or 1))
+    every = available_cpus()
     others = sorted(every - mine)
     return others if mine != every and others else []
 
@@ -330,6 +332,7 @@ class TelemetryPublisher:
             return self
         cfg_dict = config.to_dict()
         cfg_dict["publisher_cpus"] = publisher_cpus(config)
+        cfg_dict["publisher_cpus_explicit"] = bool(config.publisher_cpus)
         spec = {
             "shm": self._shm.name,
             "parent_pid": os.getpid(),

@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 from rt_controller.telemetry import ring as R
-from rt_controller.telemetry.config import make_zenoh_config
+from rt_controller.telemetry.config import available_cpus, make_zenoh_config
 from rt_controller.telemetry.wire import (
     HEADER_SIZE,
     dtype_from_schema,
@@ -99,6 +99,50 @@ def _lower_priority(nice: int, cpus: list[int]) -> None:
                     log.warning("telemetry publisher: none of CPUs %s can be used; running where started", cpus)
             except (OSError, ValueError) as exc:
                 log.warning("telemetry publisher: cannot set CPU affinity %s: %s", cpus, exc)
+
+
+def _pinned_cpus_of(pid: int) -> set[int]:
+    """CPUs that some thread of process ``pid`` is pinned to (threads allowed on every CPU
+    do not count)."""
+    try:
+        every = available_cpus()
+        pinned: set[int] = set()
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            try:
+                aff = os.sched_getaffinity(int(tid))
+            except OSError:
+                continue
+            if aff != every:
+                pinned |= aff
+        return pinned
+    except (OSError, AttributeError):
+        return set()
+
+
+class _AffinityFollower:
+    """With automatic placement (``publisher_cpus = []``), keep this process off the CPUs the
+    controller's threads are pinned to, even when the loop pins itself after starting us."""
+
+    def __init__(self, parent_pid: int, enabled: bool):
+        self.parent_pid = parent_pid
+        self.enabled = enabled and hasattr(os, "sched_setaffinity")
+        self.applied: frozenset[int] | None = None
+
+    def update(self) -> None:
+        if not self.enabled:
+            return
+        pinned = _pinned_cpus_of(self.parent_pid)
+        if not pinned:
+            return
+        target = frozenset(available_cpus() - pinned)
+        if not target or target == self.applied:
+            return
+        try:
+            os.sched_setaffinity(0, target)
+            self.applied = target
+            log.debug("telemetry publisher moved to CPUs %s (the controller is pinned to %s)", sorted(target), sorted(pinned))
+        except OSError:
+            self.enabled = False
 
 
 class _Publisher:
@@ -214,6 +258,9 @@ class _Publisher:
                 if _stop_requested or os.getppid() != parent_pid:
                     break
                 time.sleep(0.005)
+        follower = _AffinityFollower(parent_pid, enabled=not cfg["publisher_cpus_explicit"])
+        follower.update()
+        next_affinity = time.monotonic() + 0.5
         next_meta = time.monotonic() + meta_every
         next_match_check = 0.0
         matched = False
@@ -239,6 +286,9 @@ class _Publisher:
                 if closing or now - pending_since >= flush_after:
                     self.send_batch(avail)
                     pending_since = None
+            if now >= next_affinity:
+                follower.update()
+                next_affinity = now + 0.5
             if now >= next_meta:
                 self.put_meta()
                 next_meta = now + meta_every
