@@ -36,8 +36,12 @@ POLICIES = ("skip", "catch_up")
 
 
 @njit(cache=True)
-def stamp_timing(records, ri, period_us, compute_us, latency_us):
+def stamp_timing(records, ri, cycle, time_s, period_us, compute_us, latency_us):
+    """The loop's part of the record: the global cycle number and time (the law wrote the
+    cycle of its phase), and the timing."""
     rec = records[ri]
+    rec.cycle = cycle
+    rec.time = time_s
     rec.period_us = period_us
     rec.compute_us = compute_us
     rec.latency_us = latency_us
@@ -249,7 +253,7 @@ class RealtimeLoop:
                     per = t_sync - self._last_sync if self._last_sync else 0
                     self._last_sync = t_sync
                     stats.add(per, t_cmp - t_fb, t_fb - t_sync, t_cmd - t_sync)
-                    stamp_timing(records, ri, per / 1e3, (t_cmp - t_fb) / 1e3, (t_cmd - t_sync) / 1e3)
+                    stamp_timing(records, ri, due, due / self.rate_hz, per / 1e3, (t_cmp - t_fb) / 1e3, (t_cmd - t_sync) / 1e3)
                     if on_cycle is not None:
                         on_cycle(due, ri)
                     due += 1

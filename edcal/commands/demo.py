@@ -1,0 +1,175 @@
+"""``edcal demo``: the whole product on one machine, in real time.
+
+Starts the emulator (four CiA 402 drives and the robot) and the controller as separate
+processes on a fresh user-space CAN channel, records the controller's telemetry to a Rerun
+file, runs the nominal scenario with EDCAL at 10 kHz, prints the results and the loop's timing,
+and leaves nothing running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from dualv.errors import UserError
+from edcal.children import Child, edcal_argv, free_tcp_port, stop_all
+from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
+from edcal.runs import write_json
+
+DEFAULT_RRD = "edcal-demo.rrd"
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="emulator + controller as separate processes, EDCAL nominal scenario in real time, recorded to Rerun",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--duration", type=positive_float, default=20.0, metavar="S", help="seconds of trajectory (default: 20)")
+    p.add_argument("--controller", choices=("pd", "dcal", "edcal"), default="edcal", help="control law (default: edcal)")
+    p.add_argument("--scenario", choices=("nominal", "payload"), default="nominal", help="default: nominal")
+    p.add_argument("--rrd", metavar="PATH", default=DEFAULT_RRD, help=f"Rerun recording to write (default: {DEFAULT_RRD})")
+    p.add_argument("--no-rrd", action="store_true", help="do not record telemetry")
+    p.add_argument("--json", metavar="PATH", help="write the results (the keys of `edcal run`) as JSON ('-' for stdout)")
+    p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate (default: 10 kHz)")
+    p.add_argument("--lockstep", action="store_true", help="run in lock-step instead of real time")
+    add_robot_argument(p)
+    add_controller_config_argument(p)
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=run)
+
+
+def _cpus() -> tuple[int | None, int | None]:
+    """(emulator CPU, controller CPU): the last two CPUs we may run on, if there are two."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) >= 2:
+        return cpus[-2], cpus[-1]
+    return None, None
+
+
+def run(args: argparse.Namespace) -> int:
+    rrd = None if args.no_rrd else Path(args.rrd)
+    if rrd is not None and rrd.suffix != ".rrd":
+        raise UserError(f"--rrd {rrd}: a Rerun recording must end in .rrd")
+    # Validate the configuration here, before any process starts.
+    from edcal.runs import prepare_run
+
+    prepare_run(args.controller, args.scenario, args.duration, args.robot, args.controller_config, args.rate, keep_records=False)
+
+    work = Path(tempfile.mkdtemp(prefix="edcal-demo-"))
+    channel = f"demo{os.getpid() % 100000}"
+    robot_name = f"demo{os.getpid()}"
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    emu_cpu, ctl_cpu = _cpus()
+    common = []
+    if args.robot:
+        common += ["--robot", args.robot]
+    emu_argv = edcal_argv("emulate", "--interface", "uvcan", "--channel", channel, "--scenario", args.scenario, "--json", str(work / "emulator.json"), "--quiet", *common)
+    if args.lockstep:
+        emu_argv.append("--lockstep")
+    if emu_cpu is not None and not args.lockstep:
+        emu_argv += ["--cpu", str(emu_cpu)]
+    run_argv = edcal_argv(
+        "run", "--interface", "uvcan", "--channel", channel, "--controller", args.controller, "--scenario", args.scenario,
+        "--duration", repr(args.duration), "--json", str(work / "run.json"), "--progress-lines",
+        "--telemetry-listen", endpoint, "--telemetry-robot", robot_name, *common,
+    )  # fmt: skip
+    if args.controller_config:
+        run_argv += ["--controller-config", args.controller_config]
+    if args.rate:
+        run_argv += ["--rate", repr(args.rate)]
+    if args.lockstep:
+        run_argv.append("--lockstep")
+    if ctl_cpu is not None and not args.lockstep:
+        run_argv += ["--cpu", str(ctl_cpu)]
+    if rrd is None:
+        run_argv.append("--no-telemetry")
+
+    children: list[Child] = []
+    logs = {name: open(work / f"{name}.log", "w") for name in ("emulator", "recorder", "controller")}
+    c = console(stderr=args.json == "-")
+    try:
+        emu = Child("emulator", emu_argv, stdout=logs["emulator"], stderr=subprocess.STDOUT)
+        children.append(emu)
+        rec = None
+        if rrd is not None:
+            rec_argv = edcal_argv("record", "--rrd", str(rrd), "--force", "--robot", robot_name, "--endpoint", endpoint, "--json")
+            rec = Child("recorder", rec_argv, stdout=open(work / "recorder.json", "w"), stderr=logs["recorder"])
+            children.append(rec)
+        ctl = Child("controller", run_argv, stdout=subprocess.PIPE, stderr=logs["controller"])
+        children.append(ctl)
+        _follow_progress(ctl, args.quiet or args.json == "-", c)
+        code = ctl.wait(60.0)
+        if code is None:
+            raise UserError("the controller did not finish; see " + str(work / "controller.log"))
+        if rec is not None and rec.wait(20.0) is None:
+            rec.stop()
+        emu.stop()
+    finally:
+        statuses = stop_all(children)
+        for f in logs.values():
+            f.close()
+    run_path = work / "run.json"
+    if not run_path.exists():
+        tail = (work / "controller.log").read_text()[-2000:]
+        raise UserError(f"the controller wrote no results (exit {statuses.get('controller')}); its log ends with:\n{tail}")
+    result = json.loads(run_path.read_text())
+    emu_report = _load_json(work / "emulator.json")
+    rec_report = _load_json(work / "recorder.json")
+    result["demo"] = {
+        "channel": channel,
+        "work_dir": str(work),
+        "exit_status": statuses,
+        "emulator": _emulator_summary(emu_report),
+        "recording": rec_report,
+        "rrd": str(rrd) if rrd is not None else None,
+    }
+    if args.json:
+        write_json(args.json, result)
+    if args.json != "-":
+        from edcal.commands.run import print_timing
+        from edcal.commands.simulate import results_table
+
+        c.print(results_table({args.controller: result}, f"demo: {args.scenario} scenario, {result['mode']}, over uvcan/{channel}", result["theta_lumped"]))
+        c.print(f"{result['cycles']} cycles tracked in {result['wall_s']:.2f} s; stop: {result['stop_reason']}; drives disabled: {result['drives_disabled']}")
+        if result["mode"] == "realtime":
+            print_timing(c, result)
+        if rec_report:
+            c.print(f"telemetry: {rec_report.get('rows_written', 0)} cycles recorded; {rec_report.get('loss', {}).get('summary', '')}".rstrip("; "))
+        if rrd is not None:
+            c.print(f"recording: {rrd}   open it with: rerun {rrd}")
+        c.print(f"logs of the three processes: {work}")
+    return 0 if result["stable"] and result["stop_reason"] == "completed" else 1
+
+
+def _follow_progress(ctl: Child, quiet: bool, c) -> None:
+    """Read the controller's 'progress DONE TOTAL' lines until it closes stdout."""
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f} %"), TimeElapsedColumn(), console=c, disable=quiet, transient=True) as bar:
+        task = bar.add_task("starting the drives", total=None)
+        for raw in ctl.proc.stdout:
+            parts = raw.split()
+            if len(parts) == 3 and parts[0] == b"progress":
+                bar.update(task, description="tracking", completed=int(parts[1]), total=int(parts[2]))
+
+
+def _load_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _emulator_summary(report) -> dict | None:
+    if not report:
+        return None
+    keep = ("syncs", "plant_time_s", "wall_time_s", "frames_received", "frames_sent", "stop_reason")
+    return {k: report.get(k) for k in keep if k in report}
