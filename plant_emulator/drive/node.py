@@ -12,6 +12,15 @@ around the shared plant (DESIGN, bus protocol, lock-step)::
 Everything the node knows about its objects (type, access, default, limits) comes from
 the EDS through :class:`~drivers.cia402.od.DriveDictionary`; the node only adds the
 behaviour of the objects that have one (controlword, mode, PDO parameters, ...).
+
+The SYNC path is lean (it runs 10,000 times a second for each drive): PDO mappings are
+compiled into a ``struct`` codec and a value getter when they change, not per frame; the
+statusword, the event-driven TPDOs and the state machine are only re-evaluated when
+something they depend on changed (``_dirty``); a controlword equal to the last one, in the
+state it led to, is not run through the state machine again; and the objects derived from
+cyclic values (0x2077 and 0x6077 from the torque actual, 0x6071 from 0x2071) are computed
+when something reads them (SDO upload, a TPDO that maps them), not every SYNC. What the
+node answers is exactly what it would answer if all of this were recomputed every time.
 """
 
 from __future__ import annotations
@@ -60,6 +69,20 @@ MOTOR_REVOLUTIONS = (0x608F, 2)
 
 ACCEPTED_MODES = frozenset((Mode.NONE, Mode.CYCLIC_SYNC_TORQUE))
 
+#: Objects the node derives on demand from its cyclic state (see the module docstring).
+DERIVED = frozenset((TORQUE_ACTUAL_UNM, TORQUE_ACTUAL_PERMILLE, TARGET_TORQUE_PERMILLE))
+#: Objects the SYNC path rewrites without marking the node dirty.
+CYCLIC_FEEDBACK = frozenset((POSITION_ACTUAL, VELOCITY_ACTUAL, TORQUE_ACTUAL_UNM, TORQUE_ACTUAL_PERMILLE))
+#: States the drive leaves by itself (CiA 402-2 transitions 1, 13/14, quick stop completed).
+AUTOMATIC = frozenset((State.NOT_READY_TO_SWITCH_ON, State.FAULT_REACTION_ACTIVE, State.QUICK_STOP_ACTIVE))
+_OPERATIONAL = NmtState.OPERATIONAL
+_STOPPED = NmtState.STOPPED
+_ENABLED = State.OPERATION_ENABLED
+_CSTq = int(Mode.CYCLIC_SYNC_TORQUE)
+_I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
+# Kinds of RPDO entries in a compiled plan.
+_GENERIC, _CONTROLWORD, _TARGET_UNM = 0, 1, 2
+
 
 class DriveNode:
     """A CiA 402 drive in cyclic synchronous torque mode, node id ``node_id``.
@@ -102,6 +125,19 @@ class DriveNode:
         self.boots = 0
         #: Incremented when a COB-ID the emulator routes on changes.
         self.routing_version = 0
+        # -- lean SYNC path (see the module docstring)
+        self._dirty = True  # statusword / event TPDOs / automatic transitions need a look
+        self._power_on = False  # power_stage_on(self.state)
+        self._torque_actual_nm = 0.0
+        self._feedback_stale = False  # 0x2077/0x6077 lag behind _torque_actual_nm
+        self._target_stale = False  # 0x6071 lags behind 0x2071
+        self._cw_fixed: tuple[int, State] | None = None  # (controlword, the state it keeps)
+        self._sync_tpdos: list[pdo.PdoChannel] = []
+        self._event_tpdos: list[pdo.PdoChannel] = []
+        self._event_keys: frozenset = frozenset()
+        self._event_cyclic = False  # an event TPDO maps a cyclic feedback object
+        self._event_pending = False
+        self._overspeed_counts_per_s = 0.0  # below this |velocity| the overspeed check cannot fire
         self._refresh_channels()
 
     # ================================================================== lifecycle / NMT
@@ -128,6 +164,7 @@ class DriveNode:
         command, target = data[0], data[1]
         if target not in (0, self.node_id):
             return
+        self._dirty = True
         if command == NmtCommand.START:
             if self.nmt_state != NmtState.OPERATIONAL:
                 for c in self._tpdos:
@@ -144,8 +181,11 @@ class DriveNode:
             self._leave_operational(NmtState.INITIALISING)
             self._values = self.od.defaults()
             self.state = State.NOT_READY_TO_SWITCH_ON
+            self._power_on = False
             self._previous_controlword = 0
+            self._cw_fixed = None
             self._limited = False
+            self._feedback_stale = self._target_stale = False
             self._refresh_channels()
             self.boot(now)
         elif command == NmtCommand.RESET_COMMUNICATION:
@@ -183,6 +223,11 @@ class DriveNode:
         """Identifiers this node consumes besides NMT and SYNC: its SDO request and valid RPDOs."""
         return [cob.sdo_request(self.node_id)] + [c.cob_id for c in self._rpdos if c.valid]
 
+    def receive_routes(self) -> list[tuple[int, pdo.PdoChannel | None]]:
+        """``(cob_id, channel)`` of what this node consumes: its SDO request (channel None) and
+        its valid RPDOs, so a router can hand an RPDO straight to :meth:`on_rpdo`."""
+        return [(cob.sdo_request(self.node_id), None)] + [(c.cob_id, c) for c in self._rpdos if c.valid]
+
     def on_frame(self, cob_id: int, data: bytes | bytearray, now: float, *, is_remote: bool = False) -> bool:
         """A frame for this node; returns False if the identifier is not one of its own.
 
@@ -209,15 +254,27 @@ class DriveNode:
             self._on_rpdo(channel, data)
         return True
 
+    def on_rpdo(self, channel: pdo.PdoChannel, data: bytes | bytearray, now: float) -> None:
+        """A data frame on the identifier of ``channel``, one of this node's valid RPDOs
+        (:meth:`receive_routes`): :meth:`on_frame` without looking the channel up."""
+        self._now = now
+        if self.nmt_state is _STOPPED:
+            self.traffic.ignored_in_stopped += 1
+            return
+        self._on_rpdo(channel, data)
+
     def _on_rpdo(self, channel: pdo.PdoChannel, data: bytes | bytearray) -> None:
-        if self.nmt_state != NmtState.OPERATIONAL:
+        if self.nmt_state is not _OPERATIONAL:
             self.traffic.pdo_not_operational += 1
             return
-        if len(data) != channel.length or channel.length == 0:
+        if len(data) != channel.codec.size or not channel.codec.size:
             self.traffic.rpdo_wrong_length += 1
             return
-        self.traffic.rpdo_received += 1
-        if channel.synchronous:
+        traffic = self.traffic
+        traffic.rpdo_received += 1
+        if channel.transmission_type <= 240:
+            if channel.received is not None:
+                traffic.rpdo_overwritten += 1  # the previous one came late or twice in a period
             channel.received = bytes(data)  # takes effect at the next SYNC
         else:
             self._apply_rpdo(channel, bytes(data))
@@ -225,17 +282,26 @@ class DriveNode:
             self._after_change()
 
     def _apply_rpdo(self, channel: pdo.PdoChannel, data: bytes) -> None:
-        for entry, value in zip(channel.entries, channel.codec.unpack(data)):
-            if entry.high is not None and value > entry.high:
-                value = entry.high  # a PDO cannot be refused: saturate to the EDS limits
-            elif entry.low is not None and value < entry.low:
-                value = entry.low
-            try:
-                self._write_value(entry, value)
-            except ObjectAccessError:
-                # A state-dependent refusal (e.g. the mode while enabled) has no answer
-                # channel in a PDO: the value is ignored, as a real drive does.
-                pass
+        for (kind, key, entry, low, high), value in zip(channel.plan, channel.codec.unpack(data)):
+            if high is not None and value > high:
+                value = high  # a PDO cannot be refused: saturate to the EDS limits
+            elif low is not None and value < low:
+                value = low
+            if kind == _CONTROLWORD:
+                fixed = self._cw_fixed
+                if fixed is not None and fixed[0] == value and fixed[1] is self.state:
+                    continue  # the same command in the state it led to: a fixed point
+                self._write_controlword(value)
+            elif kind == _TARGET_UNM:
+                self._values[key] = value
+                self._target_stale = True
+            else:
+                try:
+                    self._write_value(entry, value)
+                except ObjectAccessError:
+                    # A state-dependent refusal (e.g. the mode while enabled) has no answer
+                    # channel in a PDO: the value is ignored, as a real drive does.
+                    pass
 
     # ================================================================== SYNC
 
@@ -248,36 +314,41 @@ class DriveNode:
 
         Returns the target torque [micro N m] the plant applies from this SYNC on, and
         whether torque is enabled (operation enabled in cyclic synchronous torque mode).
+        Without a new RPDO the previous target stays (a late master's cost is physical).
         """
         self._now = now
         self.syncs += 1
         self._last_sync_s = now
-        if self.nmt_state == NmtState.OPERATIONAL:
+        if self.nmt_state is _OPERATIONAL:
             for c in self._rpdos:
                 if c.received is not None:
                     data, c.received = c.received, None
                     self._apply_rpdo(c, data)
                     self._rpdo_since_sync = True
-        self._advance_automatic()
-        if self.state == State.OPERATION_ENABLED:
+        if self.state in AUTOMATIC:
+            self._advance_automatic()
+        if self.state is _ENABLED:
             self._sync_armed = True
             if self._rpdo_since_sync:
                 self._syncs_without_rpdo = 0
             else:
                 self._syncs_without_rpdo += 1
-            limit = int(self._values[(PROTECTION, 1)])
+                self.traffic.rpdo_held += 1
+            limit = self._values[(PROTECTION, 1)]
             if limit and self._syncs_without_rpdo >= limit:
                 self._fault(EmcyCode.RPDO_TIMEOUT,
                             f"no valid RPDO for {self._syncs_without_rpdo} SYNC periods")
         self._rpdo_since_sync = False
-        self._after_change()
-        enabled = self.torque_enabled
-        return (int(self._values[TARGET_TORQUE_UNM]) if enabled else 0), enabled
+        if self._dirty or self._event_cyclic or self._event_pending:
+            self._after_change()
+        v = self._values
+        if self.state is _ENABLED and v[MODE_DISPLAY] == _CSTq:
+            return int(v[TARGET_TORQUE_UNM]), True
+        return 0, False
 
     @property
     def torque_enabled(self) -> bool:
-        return (self.state == State.OPERATION_ENABLED
-                and int(self._values[MODE_DISPLAY]) == Mode.CYCLIC_SYNC_TORQUE)
+        return self.state is _ENABLED and self._values[MODE_DISPLAY] == _CSTq
 
     def sync_feedback(self, position_counts: int, velocity_counts_per_s: int, torque_actual_nm: float,
                       torque_limited: bool, now: float | None = None) -> None:
@@ -285,23 +356,25 @@ class DriveNode:
         if now is not None:
             self._now = now
         v = self._values
-        v[POSITION_ACTUAL] = _saturate_i32(int(position_counts))
-        v[VELOCITY_ACTUAL] = _saturate_i32(int(velocity_counts_per_s))
-        v[TORQUE_ACTUAL_UNM] = nm_to_micro_nm(float(torque_actual_nm))
-        rated_mnm = int(v[RATED_TORQUE_MNM]) or 1
-        permille = round(float(torque_actual_nm) * 1e6 / rated_mnm)
-        v[TORQUE_ACTUAL_PERMILLE] = max(-32768, min(32767, permille))
-        self._limited = bool(torque_limited)
-        if power_stage_on(self.state):
-            rpm = abs(int(velocity_counts_per_s)) * 60.0 * int(v[MOTOR_REVOLUTIONS]) / int(v[ENCODER_INCREMENTS])
+        p = int(position_counts)
+        w = int(velocity_counts_per_s)
+        v[POSITION_ACTUAL] = p if _I32_MIN <= p <= _I32_MAX else _saturate_i32(p)
+        v[VELOCITY_ACTUAL] = w if _I32_MIN <= w <= _I32_MAX else _saturate_i32(w)
+        self._torque_actual_nm = float(torque_actual_nm)
+        self._feedback_stale = True
+        limited = bool(torque_limited)
+        if limited is not self._limited:
+            self._limited = limited
+            self._dirty = True
+        if self._power_on and abs(w) >= self._overspeed_counts_per_s:
+            rpm = abs(w) * 60.0 * int(v[MOTOR_REVOLUTIONS]) / int(v[ENCODER_INCREMENTS])
             limit_rpm = int(v[(PROTECTION, 4)])
             if rpm > limit_rpm:
                 self._fault(EmcyCode.VELOCITY_CONTROLLER, f"overspeed {rpm:.0f} rpm > {limit_rpm} rpm")
-        self._after_change()
-        if self.nmt_state == NmtState.OPERATIONAL:
-            for c in self._tpdos:
-                if not c.valid or not c.synchronous:
-                    continue
+        if self._dirty or self._event_cyclic or self._event_pending:
+            self._after_change()
+        if self.nmt_state is _OPERATIONAL:
+            for c in self._sync_tpdos:
                 if c.transmission_type == 0:
                     data = self._pack(c)
                     if data != c.last_data:
@@ -317,25 +390,30 @@ class DriveNode:
     def poll(self, now: float) -> None:
         """Timers: heartbeat, event timers and inhibit times, SDO timeout, SYNC watchdog."""
         self._now = now
-        self.sdo.poll(now)
-        if self.nmt_state != NmtState.INITIALISING and now >= self._next_heartbeat:
+        if self.sdo.busy:
+            self.sdo.poll(now)
+        if now >= self._next_heartbeat and self.nmt_state != NmtState.INITIALISING:
             self._send_raw(cob.heartbeat(self.node_id), bytes((int(self.nmt_state),)))
             period = int(self._values[HEARTBEAT_MS]) * 1e-3
             self._next_heartbeat += period
             if self._next_heartbeat <= now:
                 self._next_heartbeat = now + period
-        if self._sync_armed and self.state == State.OPERATION_ENABLED:
+        if self._sync_armed and self.state is _ENABLED:
             timeout = self.sync_timeout_s()
             if timeout and now - self._last_sync_s > timeout:
                 self._fault(EmcyCode.SYNC_CONTROLLER,
                             f"no SYNC for {(now - self._last_sync_s) * 1e3:.0f} ms")
-        self._advance_automatic()
-        self._after_change()
-        if self.nmt_state == NmtState.OPERATIONAL:
-            for c in self._tpdos:
-                if c.valid and not c.synchronous and c.event_timer_s and now - c.last_tx_s >= c.event_timer_s:
+        if self.state in AUTOMATIC:
+            self._advance_automatic()
+        if self._dirty or self._event_cyclic:
+            self._after_change()
+        if self.nmt_state is _OPERATIONAL and self._event_tpdos:
+            for c in self._event_tpdos:
+                if c.event_timer_s and now - c.last_tx_s >= c.event_timer_s:
                     c.event_pending = True
-            self._send_event_tpdos()
+                    self._event_pending = True
+            if self._event_pending:
+                self._send_event_tpdos()
 
     def sync_timeout_s(self) -> float:
         """The SYNC-loss watchdog time (0 = off)."""
@@ -359,6 +437,7 @@ class DriveNode:
         v[ERROR_REGISTER] = int(v[ERROR_REGISTER]) | register_bits_for(code)
         self._push_error_history(code)
         self._send_emcy(code)
+        self._dirty = True
         if self.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE):
             self._set_state(State.FAULT_REACTION_ACTIVE)
 
@@ -388,6 +467,8 @@ class DriveNode:
         if new == old:
             return
         self.state = new
+        self._dirty = True
+        self._power_on = power_stage_on(new)
         if new == State.OPERATION_ENABLED:
             self._syncs_without_rpdo = 0
             self._sync_armed = False
@@ -405,6 +486,18 @@ class DriveNode:
             self._set_state(State.FAULT)
         elif self.state == State.QUICK_STOP_ACTIVE and int(self._values[QUICK_STOP_OPTION]) < 5:
             self._set_state(State.SWITCH_ON_DISABLED)
+
+    def _write_controlword(self, value: int) -> None:
+        v = self._values
+        v[CONTROLWORD] = value
+        qs = int(v[QUICK_STOP_OPTION])
+        new = next_state(self.state, int(value), self._previous_controlword, qs)
+        self._set_state(new)
+        self._previous_controlword = int(value)
+        self._dirty = True
+        # The same controlword again from the state it led to changes nothing when that
+        # state is a fixed point: remember it so the SYNC path can skip the evaluation.
+        self._cw_fixed = (int(value), new) if next_state(new, int(value), int(value), qs) is new else None
 
     def _statusword(self) -> int:
         s = int(self.state)
@@ -431,6 +524,7 @@ class DriveNode:
         entry = self.od.entry(index, subindex)
         if index == TRAFFIC_COUNTERS and subindex > 0:
             return self._counter(subindex)
+        self._materialize()
         return self._values[(entry.index, entry.subindex)]
 
     def write(self, index: int, subindex: int, value: Value) -> None:
@@ -448,6 +542,7 @@ class DriveNode:
     def _sdo_read(self, entry: ObjectEntry) -> bytes:
         if entry.index == TRAFFIC_COUNTERS and entry.subindex > 0:
             return entry.encode(self._counter(entry.subindex))
+        self._materialize()
         return entry.encode(self._values[(entry.index, entry.subindex)])
 
     def _sdo_write(self, entry: ObjectEntry, data: bytes) -> None:
@@ -461,6 +556,8 @@ class DriveNode:
         key = (entry.index, entry.subindex)
         index, sub = key
         v = self._values
+        self._dirty = True
+        self._cw_fixed = None  # e.g. 0x605A changes what a controlword does
         channel = self._channel_by_index.get(index)
         if channel is not None:
             if pdo.is_pdo_comm(index):
@@ -469,13 +566,11 @@ class DriveNode:
                 pdo.check_mapping_write(self.od, channel, sub, int(value), self._value_of)
             v[key] = value
             channel.refresh(self.od, self._value_of)
+            self._compile_channels()
             self.routing_version += 1
             return
         if key == CONTROLWORD:
-            v[key] = value
-            qs = int(v[QUICK_STOP_OPTION])
-            self._set_state(next_state(self.state, int(value), self._previous_controlword, qs))
-            self._previous_controlword = int(value)
+            self._write_controlword(value)
             return
         if key == MODE:
             if int(value) not in ACCEPTED_MODES:
@@ -517,24 +612,85 @@ class DriveNode:
         if key == TARGET_TORQUE_PERMILLE:
             v[key] = value
             v[TARGET_TORQUE_UNM] = int(value) * int(v[RATED_TORQUE_MNM])  # per mille x mN m = micro N m
+            self._target_stale = False
             return
         if key == TARGET_TORQUE_UNM:
             v[key] = value
             rated = int(v[RATED_TORQUE_MNM]) or 1
             v[TARGET_TORQUE_PERMILLE] = max(-32768, min(32767, round(int(value) / rated)))
+            self._target_stale = False
             return
+        if key in CYCLIC_FEEDBACK:
+            self._materialize()  # a local write of one must not be overwritten by a stale derivation
+            self._feedback_stale = False
         v[key] = value
+        self._refresh_limits()
 
     def _value_of(self, index: int, subindex: int) -> Value:
         return self._values[(index, subindex)]
+
+    def _materialize(self) -> None:
+        """Compute the derived objects (:data:`DERIVED`) from the cyclic state, if stale."""
+        v = self._values
+        if self._feedback_stale:
+            self._feedback_stale = False
+            tq = self._torque_actual_nm
+            v[TORQUE_ACTUAL_UNM] = nm_to_micro_nm(tq)
+            rated_mnm = int(v[RATED_TORQUE_MNM]) or 1
+            permille = round(tq * 1e6 / rated_mnm)
+            v[TORQUE_ACTUAL_PERMILLE] = max(-32768, min(32767, permille))
+        if self._target_stale:
+            self._target_stale = False
+            rated = int(v[RATED_TORQUE_MNM]) or 1
+            v[TARGET_TORQUE_PERMILLE] = max(-32768, min(32767, round(int(v[TARGET_TORQUE_UNM]) / rated)))
 
     # ================================================================== internals
 
     def _refresh_channels(self) -> None:
         for c in self._channels:
             c.refresh(self.od, self._value_of)
+        self._compile_channels()
         self.routing_version += 1
+        self._refresh_limits()
         self._values[STATUSWORD] = self._statusword()
+
+    def _compile_channels(self) -> None:
+        """Derive what the SYNC path needs from the channels (after any PDO change)."""
+        self._sync_tpdos = [c for c in self._tpdos if c.valid and c.synchronous]
+        self._event_tpdos = [c for c in self._tpdos if c.valid and not c.synchronous]
+        self._event_keys = frozenset(k for c in self._event_tpdos for k in c.keys)
+        self._event_cyclic = not self._event_keys.isdisjoint(CYCLIC_FEEDBACK)
+        self._event_pending = any(c.event_pending for c in self._event_tpdos)
+        for c in self._tpdos:
+            c.derived = not DERIVED.isdisjoint(c.keys)
+        # Receiving an object an event TPDO maps must be able to trigger that TPDO: such
+        # objects take the generic path, which marks the node dirty.
+        watched = self._event_keys
+        for c in self._rpdos:
+            plan = []
+            for e in c.entries:
+                key = (e.index, e.subindex)
+                if key == CONTROLWORD:
+                    kind = _CONTROLWORD
+                elif key == TARGET_TORQUE_UNM and not {TARGET_TORQUE_UNM, TARGET_TORQUE_PERMILLE} & watched:
+                    kind = _TARGET_UNM
+                else:
+                    kind = _GENERIC
+                plan.append((kind, key, e, e.low, e.high))
+            c.plan = tuple(plan)
+
+    def _refresh_limits(self) -> None:
+        """Cached thresholds of the SYNC path, from the objects they come from."""
+        v = self._values
+        try:
+            limit_rpm = int(v[(PROTECTION, 4)])
+            counts_per_rev = int(v[ENCODER_INCREMENTS]) / (int(v[MOTOR_REVOLUTIONS]) or 1)
+        except (KeyError, ZeroDivisionError):
+            self._overspeed_counts_per_s = 0.0  # always run the exact check
+            return
+        # The exact check (in rpm) runs only above 99.9 % of the limit in counts/s: the
+        # margin covers the rounding of this conversion.
+        self._overspeed_counts_per_s = 0.999 * limit_rpm * counts_per_rev / 60.0
 
     def _restart_heartbeat(self) -> None:
         period = int(self._values[HEARTBEAT_MS]) * 1e-3
@@ -542,24 +698,31 @@ class DriveNode:
 
     def _after_change(self) -> None:
         """Recompute the statusword and send the event-driven TPDOs whose data changed."""
+        self._dirty = False
         self._values[STATUSWORD] = self._statusword()
-        if self.nmt_state != NmtState.OPERATIONAL:
+        if self.nmt_state is not _OPERATIONAL:
             return
-        for c in self._tpdos:
-            if c.valid and not c.synchronous and self._pack(c) != c.last_data:
+        for c in self._event_tpdos:
+            if self._pack(c) != c.last_data:
                 c.event_pending = True
-        self._send_event_tpdos()
+                self._event_pending = True
+        if self._event_pending:
+            self._send_event_tpdos()
 
     def _send_event_tpdos(self) -> None:
-        for c in self._tpdos:
-            if c.event_pending and c.valid and not c.synchronous:
+        pending = False
+        for c in self._event_tpdos:
+            if c.event_pending:
                 if self._now - c.last_tx_s < c.inhibit_time_s:
-                    continue  # sent by poll() once the inhibit time has passed
+                    pending = True
+                    continue  # sent by poll() or the next SYNC once the inhibit time has passed
                 self._transmit(c, self._pack(c))
+        self._event_pending = pending
 
     def _pack(self, c: pdo.PdoChannel) -> bytes:
-        v = self._values
-        return c.codec.pack(*[v[(e.index, e.subindex)] for e in c.entries])
+        if c.derived:
+            self._materialize()
+        return c.codec.pack(*c.getter(self._values))
 
     def _transmit(self, c: pdo.PdoChannel, data: bytes) -> None:
         c.last_data = data

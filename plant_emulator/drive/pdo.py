@@ -2,7 +2,8 @@
 
 A channel's behaviour is derived from its communication parameter (0x1400+n / 0x1800+n)
 and mapping parameter (0x1600+n / 0x1A00+n) objects every time one of them is written;
-the cyclic path then only uses the precompiled :class:`struct.Struct` of the channel.
+the cyclic path then only uses what :meth:`PdoChannel.refresh` compiled: the
+:class:`struct.Struct` of the mapping and a getter of the mapped values.
 Mapping validation (what may be mapped, in which state) lives here too, so the SDO path
 and the channel agree on it.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass, field
+from operator import itemgetter
 from typing import Callable
 
 from drivers.cia402 import cob
@@ -50,6 +52,15 @@ class PdoChannel:
     event_timer_s: float = 0.0
     entries: tuple[ObjectEntry, ...] = ()
     codec: struct.Struct = field(default_factory=lambda: struct.Struct("<"))
+    #: (index, sub-index) of each mapped object, and a getter that takes them, as a tuple,
+    #: from a dict of values (compiled on refresh, not per frame).
+    keys: tuple[tuple[int, int], ...] = ()
+    getter: Callable[[dict], tuple] = field(default=lambda values: (), repr=False)
+    #: What receiving each mapped object does (RPDO), compiled by the node that owns the
+    #: channel whenever a PDO changes: ``(kind, key, entry, low, high)`` per entry.
+    plan: tuple = ()
+    #: The mapping holds objects whose value the node derives on demand (TPDO).
+    derived: bool = False
     # run time
     sync_counter: int = 0
     last_data: bytes | None = None
@@ -86,10 +97,22 @@ class PdoChannel:
             entries.append(od.entry(mapped >> 16, (mapped >> 8) & 0xFF))
         self.entries = tuple(entries)
         self.codec = struct.Struct("<" + "".join(FIXED_FORMATS[x.data_type][1:] for x in entries))
+        self.keys = tuple((x.index, x.subindex) for x in entries)
+        self.getter = tuple_getter(self.keys)
         self.sync_counter = 0
         self.last_data = None
         self.received = None
         self.event_pending = False
+
+
+def tuple_getter(keys: tuple) -> Callable[[dict], tuple]:
+    """``values -> tuple(values[k] for k in keys)`` in one C call (itemgetter), for any length."""
+    if not keys:
+        return lambda values: ()
+    if len(keys) == 1:
+        one = itemgetter(keys[0])
+        return lambda values: (one(values),)
+    return itemgetter(*keys)
 
 
 def discover_channels(od: DriveDictionary) -> list[PdoChannel]:

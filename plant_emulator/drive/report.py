@@ -19,6 +19,9 @@ class TrafficCounters:
     sync_wrong_length: int = 0
     rtr: int = 0
     ignored_in_stopped: int = 0
+    # Cyclic facts, not bad traffic: a late or silent master.
+    rpdo_held: int = 0  # SYNCs in operation enabled without a new RPDO: the previous command stayed
+    rpdo_overwritten: int = 0  # synchronous RPDOs replaced by a newer one before a SYNC applied them
 
     def bad_total(self) -> int:
         return (self.sdo_malformed + self.rpdo_wrong_length + self.pdo_not_operational
