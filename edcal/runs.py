@@ -39,15 +39,19 @@ def prepare_run(
     controller_config: str | None = None,
     rate_hz: float | None = None,
     keep_records: bool = True,
+    overrides: dict | None = None,
 ) -> PreparedRun:
-    """Load and validate everything a run needs, before anything moves."""
+    """Load and validate everything a run needs, before anything moves. ``overrides`` maps
+    dotted configuration keys (``"common.lambda"``) to values."""
     if scenario not in SCENARIOS:
         raise UserError(f"unknown scenario {scenario!r}: choose one of {', '.join(SCENARIOS)}")
     if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and duration_s > 0):
         raise UserError(f"--duration must be a positive number of seconds, got {duration_s}")
     desc = load_description(robot)
-    overrides = {"loop.rate_hz": rate_hz} if rate_hz is not None else None
-    config = load_controller_config(controller, controller_config, overrides=overrides)
+    overrides = dict(overrides or {})
+    if rate_hz is not None:
+        overrides["loop.rate_hz"] = rate_hz
+    config = load_controller_config(controller, controller_config, overrides=overrides or None)
     trajectory = build_trajectory(desc, config.rate_hz, duration_s)
     records = empty_records(trajectory.n_samples) if keep_records else None
     ctrl = Controller(config, desc, trajectory, records=records if records is not None else empty_records(1))

@@ -22,11 +22,12 @@ def simulate(
     keep_records: bool = True,
     progress: Callable[[int, int], None] | None = None,
     plant_substeps: int = 1,
+    overrides: dict | None = None,
 ) -> tuple[dict, PreparedRun]:
     """Run one scenario in process. Returns (result record, the prepared run with its records).
 
     ``progress(done, total)`` is called every few thousand cycles."""
-    run = prepare_run(controller, scenario, duration_s, robot, controller_config, rate_hz, keep_records)
+    run = prepare_run(controller, scenario, duration_s, robot, controller_config, rate_hz, keep_records, overrides)
     plant = Plant(run.desc, scenario=scenario, cycle_period_s=run.config.period_s, substeps=plant_substeps)
     hw = InProcessHardware(plant, JointScaling.from_description(run.desc))
     index = None if keep_records else (lambda k: 0)

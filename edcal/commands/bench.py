@@ -1,0 +1,98 @@
+"""``edcal bench``: the real-time performance of this machine and of the product, in one run.
+
+1. floor: the machine's stall floor on the controller's CPU (a busy-loop probe), and the
+   deadline misses a 10 kHz loop would see from the stalls alone;
+2. realtime: the closed loop in real time at 10 kHz over the user-space bus, the emulator in
+   another process on the other CPU;
+3. lockstep: lock-step throughput over the bus (simulated seconds per wall second);
+4. floor again, and the ratio of the loop's misses to the floor's.
+
+Numbers, never a pass/fail: the machine is shared and noisy, so timing is reported as
+percentiles next to the floor measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import tempfile
+from pathlib import Path
+
+from edcal.children import Child, edcal_argv
+from edcal.commands._common import console, positive_float
+from edcal.runs import write_json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help="stall floor, 10 kHz closed loop in real time, lock-step throughput", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--duration", type=positive_float, default=10.0, metavar="S", help="seconds of real-time closed loop (default 10)")
+    p.add_argument("--lockstep-duration", type=positive_float, default=2.0, metavar="S", help="simulated seconds of the lock-step run (default 2)")
+    p.add_argument("--floor-duration", type=positive_float, default=2.0, metavar="S", help="seconds of each stall-floor probe (default 2)")
+    p.add_argument("--controller", choices=("pd", "dcal", "edcal"), default="edcal")
+    p.add_argument("--json", metavar="PATH", help="write the numbers as JSON ('-' for stdout)")
+    p.set_defaults(func=run)
+
+
+def _cpus():
+    cpus = sorted(os.sched_getaffinity(0))
+    return (cpus[-2], cpus[-1]) if len(cpus) >= 2 else (None, cpus[0])
+
+
+def _closed_loop(controller: str, duration: float, lockstep: bool, emu_cpu, ctl_cpu, work: Path) -> dict:
+    from edcal.bus_run import run_over_bus
+
+    channel = f"bench{os.getpid() % 100000}{'l' if lockstep else 'r'}"
+    argv = edcal_argv("emulate", "--interface", "uvcan", "--channel", channel, "--quiet", "--json", str(work / f"emu-{channel}.json"))
+    if lockstep:
+        argv.append("--lockstep")
+    elif emu_cpu is not None:
+        argv += ["--cpu", str(emu_cpu)]
+    emu = Child("emulator", argv, stdout=open(work / f"emu-{channel}.log", "w"), stderr=open(work / f"emu-{channel}.err", "w"))
+    try:
+        return run_over_bus("uvcan", channel, controller, "nominal", duration, lockstep=lockstep, cpu=None if lockstep else ctl_cpu)
+    finally:
+        emu.stop()
+
+
+def run(args: argparse.Namespace) -> int:
+    from rt_controller.stall_probe import measure_floor
+
+    emu_cpu, ctl_cpu = _cpus()
+    work = Path(tempfile.mkdtemp(prefix="edcal-bench-"))
+    c = console(stderr=args.json == "-")
+    c.print(f"1/4 stall floor on CPU {ctl_cpu} ({args.floor_duration:g} s)")
+    floor_before = measure_floor(args.floor_duration, cpu=ctl_cpu)
+    c.print(f"2/4 closed loop in real time at 10 kHz ({args.duration:g} s; emulator on CPU {emu_cpu}, controller on CPU {ctl_cpu})")
+    rt = _closed_loop(args.controller, args.duration, False, emu_cpu, ctl_cpu, work)
+    c.print(f"3/4 lock-step over the bus ({args.lockstep_duration:g} simulated s)")
+    ls = _closed_loop(args.controller, args.lockstep_duration, True, emu_cpu, ctl_cpu, work)
+    c.print(f"4/4 stall floor again ({args.floor_duration:g} s)")
+    floor_after = measure_floor(args.floor_duration, cpu=ctl_cpu)
+    floor = {
+        k: 0.5 * (floor_before[k] + floor_after[k]) for k in ("stall_pct", "stalls_over_100us_per_s", "deadline_miss_pct")
+    }
+    floor["before"] = floor_before
+    floor["after"] = floor_after
+    realtime = {k: rt.get(k) for k in ("rate_hz", "target_rate_hz", "deadline_miss_pct", "period_us", "compute_us", "latency_us", "feedback_latency_us", "missed_deadlines", "overruns", "cycles_due", "feedback_missing", "stop_reason", "rmse_xy_m", "rt_setup")}
+    lock = {"realtime_factor": (ls["cycles"] / ls["rate_hz"]) / ls["wall_s"] if ls["wall_s"] > 0 else 0.0, "cycles": ls["cycles"], "wall_s": ls["wall_s"], "stop_reason": ls["stop_reason"]}
+    ratio = realtime["deadline_miss_pct"] / floor["deadline_miss_pct"] if floor["deadline_miss_pct"] > 0 else float("inf")
+    out = {"floor": floor, "realtime": realtime, "lockstep": lock, "miss_to_floor_ratio": ratio, "work_dir": str(work)}
+    if args.json:
+        write_json(args.json, out)
+    if args.json != "-":
+        from rich.table import Table
+
+        c.print(f"floor: {floor['stall_pct']:.2f} % of a busy loop lost to stalls, {floor['stalls_over_100us_per_s']:.0f} stalls > 100 us per second; "
+                f"a 10 kHz loop would miss {floor['deadline_miss_pct']:.3f} % of its deadlines from the stalls alone")  # fmt: skip
+        t = Table(title=f"closed loop in real time: {realtime['rate_hz']:.0f} Hz achieved of {realtime['target_rate_hz']:.0f}", show_edge=False)
+        t.add_column("[us]")
+        for col in ("p50", "p99", "p99.9", "max"):
+            t.add_column(col, justify="right")
+        for key, label in (("period_us", "period"), ("compute_us", "compute"), ("feedback_latency_us", "SYNC -> feedback"), ("latency_us", "SYNC -> command")):
+            v = realtime[key]
+            t.add_row(label, f"{v['p50']:.1f}", f"{v['p99']:.1f}", f"{v['p999']:.1f}", f"{v['max']:.0f}")
+        c.print(t)
+        c.print(f"deadline misses {realtime['deadline_miss_pct']:.3f} % = {ratio:.2f} x the floor; stop: {realtime['stop_reason']}")
+        c.print(f"lock-step: {lock['realtime_factor']:.2f} x real time ({lock['cycles']} cycles in {lock['wall_s']:.2f} s)")
+    return 0
