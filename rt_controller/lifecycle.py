@@ -6,7 +6,8 @@
     -> approach: a smooth quintic from where the robot stands to the start of the trajectory
        (skipped when it is already there)
     -> track the scenario's trajectory
-    -> ramp: hold the last desired position at rest and ramp the torque down to zero
+    -> ramp: hold the last desired position at rest (first half: full torque, the robot comes
+       to rest there), then ramp the torque down to zero
     -> deactivate (zero torque, disable the drives, NMT pre-operational)
     -> report
 
@@ -58,6 +59,15 @@ class LifecycleReport:
     errors: list = field(default_factory=list)
     deactivated: bool = False
     track_wall_s: float = 0.0
+
+
+def ramp_scale(k: int, n: int) -> float:
+    """Torque scale of cycle k of an n-cycle stop: hold with full torque for the first half
+    (the robot comes to rest at the held position), then ramp linearly to zero."""
+    half = n // 2
+    if k < half:
+        return 1.0
+    return max(0.0, 1.0 - (k + 1 - half) / max(n - half, 1))
 
 
 class RunLifecycle:
@@ -159,7 +169,7 @@ class RunLifecycle:
                 ctrl.enter_hold(k_now)
                 n_ramp = max(1, int(round(o.ramp_s * ctrl.config.rate_hz)))
                 self.loop.stop_request = None
-                ramp = Phase("ramp", ctrl, n_ramp, torque_scale=lambda k, n=n_ramp: max(0.0, 1.0 - (k + 1) / n), metrics=np.zeros_like(ctrl.metrics))
+                ramp = Phase("ramp", ctrl, n_ramp, torque_scale=lambda k, n=n_ramp: ramp_scale(k, n), metrics=np.zeros_like(ctrl.metrics))
                 r2 = self.loop.run([ramp], realtime=o.realtime)
                 rep.phases.update({k: rep.phases.get(k, 0) + v for k, v in r2.phase_cycles.items()})
                 if r2.error is not None:

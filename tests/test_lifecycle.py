@@ -1,0 +1,184 @@
+"""The life cycle and the real-time loop's accounting, on in-process hardware (no bus):
+approach, track, ramp; stops; missing feedback; the overrun policies."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.cia402.errors import DriveFault, FeedbackTimeout
+from edcal.inprocess import InProcessHardware
+from edcal.runs import prepare_run
+from plant_emulator.plant import Plant
+from rt_controller.hardware.base import JointScaling
+from rt_controller.lifecycle import LifecycleOptions, RunLifecycle
+from rt_controller.realtime import Phase, RealtimeLoop
+from rt_controller.telemetry.record import empty_records
+
+
+class Hardware(InProcessHardware):
+    """In-process drives with the pieces the life cycle uses, and hooks to misbehave."""
+
+    def __init__(self, plant, scaling):
+        super().__init__(plant, scaling)
+        self.enabled[:] = False
+        self.calls = []
+        self.fail_reads: set[int] = set()  # read numbers that time out
+        self.fault_at: int | None = None
+        self.reads = 0
+        self.last_written = np.zeros(4)
+
+    def configure(self):
+        self.calls.append("configure")
+
+    def activate(self):
+        self.calls.append("activate")
+        self.enabled[:] = True
+
+    def deactivate(self):
+        self.calls.append("deactivate")
+        super().deactivate()
+
+    def read(self):
+        self.trigger()
+        n = self.reads
+        self.reads += 1
+        if n in self.fail_reads:
+            raise FeedbackTimeout([1, 2, 3, 4], n, 1e-4)
+        if self.fault_at is not None and n >= self.fault_at:
+            raise DriveFault(2, 0x8611, 0x81, "test fault")
+        return super().read()
+
+    def held(self):
+        return self.q, self.q_dot
+
+    def write(self, torque_nm):
+        self.last_written[:] = torque_nm
+        super().write(torque_nm)
+
+
+def setup(duration=0.5, initial_pose=None, controller="dcal", **opts):
+    run = prepare_run(controller, "nominal", duration, keep_records=False)
+    run.controller.records = empty_records(256)
+    plant = Plant(run.desc, cycle_period_s=run.config.period_s, initial_pose=initial_pose)
+    hw = Hardware(plant, JointScaling.from_description(run.desc))
+    options = LifecycleOptions(realtime=False, handle_signals=False, ramp_s=0.01, **opts)
+    return run, hw, RunLifecycle(hw, run.controller, options)
+
+
+def test_a_run_goes_through_every_phase_in_order():
+    run, hw, life = setup()
+    rep = life.run()
+    assert rep.stop_reason == "completed"
+    assert hw.calls == ["configure", "activate", "deactivate"]
+    assert rep.phases == {"track": 5000, "ramp": 100}
+    assert rep.deactivated
+    # the ramp ends at zero torque
+    np.testing.assert_allclose(hw.last_written, 0.0, atol=1e-12)
+    assert run.controller.results()["rmse_xy_m"] < 2e-4
+
+
+def test_the_robot_is_moved_smoothly_to_the_start_when_it_stands_elsewhere():
+    run, hw, life = setup(initial_pose=[0.005, -0.003, np.radians(1.0)])
+    rep = life.run()
+    assert rep.stop_reason == "completed"
+    assert rep.start_pose == pytest.approx([0.005, -0.003, np.radians(1.0)], abs=5e-5)  # FK of quantized counts
+    assert rep.approach_s >= 0.5
+    assert rep.phases["approach"] == round(rep.approach_s * 10000)
+    # after the approach the tracking starts where the trajectory starts: no jump
+    assert run.controller.results()["max_pose_error_m"] < 1e-3
+    # the approach's cycles do not count in the criteria
+    assert run.controller.results()["cycles"] == 5000
+
+
+def test_a_stop_request_holds_where_the_trajectory_is_and_ramps_down():
+    run, hw, life = setup(duration=2.0)
+    life.options.ramp_s = 0.2
+    calls = {"n": 0}
+
+    def on_cycle(due, ri):
+        calls["n"] += 1
+        if calls["n"] == 3000:
+            life.request_stop("stopped by test")
+
+    life.loop.on_cycle = on_cycle
+    rep = life.run()
+    assert rep.stop_reason == "stopped by test"
+    assert rep.phases["track"] == 3000 and rep.phases["ramp"] == 2000
+    np.testing.assert_allclose(hw.last_written, 0.0, atol=1e-12)
+    assert hw.calls[-1] == "deactivate"
+    # the platform was moving at ~0.7 m/s; it came to rest where the trajectory was at the stop
+    assert np.linalg.norm(hw.plant.pose_dot[:2]) < 1e-3
+    held = run.controller.desired[0, 36:39]
+    assert np.linalg.norm(hw.plant.pose[:2] - held[:2]) < 1e-3
+
+
+def test_an_occasional_lost_feedback_is_survived_and_counted():
+    run, hw, life = setup(max_missing_feedback=3)
+    hw.fail_reads = {1000, 2000, 2001}  # read 0 samples before enabling; loop reads follow
+    rep = life.run()
+    assert rep.stop_reason == "completed"
+    assert life.loop.stats.feedback_missing == 3
+    assert life.loop.stats.max_consecutive_missing == 2
+
+
+def test_feedback_missing_for_too_long_stops_without_a_ramp():
+    run, hw, life = setup(max_missing_feedback=3)
+    hw.fail_reads = {1500, 1501, 1502}
+    rep = life.run()
+    assert rep.stop_reason == "feedback missing for 3 cycles in a row"
+    assert "ramp" not in rep.phases
+    assert hw.calls[-1] == "deactivate"
+
+
+def test_a_drive_fault_stops_at_once_and_disables():
+    run, hw, life = setup()
+    hw.fault_at = 800
+    rep = life.run()
+    assert rep.stop_reason.startswith("DriveFault: drive 2 fault: EMCY 0x8611")
+    assert "ramp" not in rep.phases
+    assert rep.errors and hw.calls[-1] == "deactivate"
+
+
+class FakeClock:
+    """A clock that moves 1 us per reading, plus jumps the test injects."""
+
+    def __init__(self):
+        self.t = 0
+
+    def __call__(self):
+        self.t += 1000
+        return self.t
+
+
+class SlowOnce(Hardware):
+    def __init__(self, plant, scaling, clock, at, stall_ns):
+        super().__init__(plant, scaling)
+        self.clock, self.at, self.stall_ns = clock, at, stall_ns
+        self.enabled[:] = True
+
+    def read(self):
+        if self.reads == self.at:
+            self.clock.t += self.stall_ns
+        return super().read()
+
+
+@pytest.mark.parametrize("policy, expect_missed", [("skip", 3), ("catch_up", 0)])
+def test_overrun_policies(policy, expect_missed):
+    run = prepare_run("pd", "nominal", 0.1, keep_records=False)
+    clock = FakeClock()
+    plant = Plant(run.desc)
+    hw = SlowOnce(plant, JointScaling.from_description(run.desc), clock, at=100, stall_ns=450_000)
+    loop = RealtimeLoop(hw, 10000.0, empty_records(64), policy=policy, clock_ns=clock, warn=lambda m: None)
+    res = loop.run([Phase("track", run.controller, 300)])
+    s = loop.stats
+    assert s.overruns >= 1  # the stalled cycle ran past the next deadline
+    assert s.missed_deadlines == expect_missed
+    if policy == "skip":
+        # the trajectory index follows time: 300 deadlines in total, 3 of them skipped
+        assert res.cycles == 297 and s.cycles_due == 300
+    else:
+        assert res.cycles == 300
+    summary = s.summary(10000.0, res.wall_s)
+    assert summary["deadline_miss_pct"] > 0
+    assert summary["period_us"]["max"] >= 450.0
