@@ -4,25 +4,47 @@ The :class:`Emulator` owns a python-can bus, the :class:`~plant_emulator.drive.D
 objects (node ids 1..4 = joints 1..4) and the plant. It routes every received frame
 (NMT to all nodes, SYNC to the cycle orchestration, SDO/RPDO to the node whose COB-ID
 it is), runs the nodes' timers (heartbeat, SDO timeout, SYNC watchdog) and, on each
-SYNC, does the lock-step cycle of DESIGN section 4:
+SYNC, does the cycle of DESIGN section 4:
 
 1. ``cmd, enabled = node.sync_command(now)`` for every node (RPDO1 received since the
-   last SYNC takes effect now),
-2. ``feedback = plant.sync(cmd, enabled)``: the plant integrates from the previous SYNC
-   with the torque that was active, applies the new torque, samples the encoders,
-3. ``node.sync_feedback(...)`` for every node: OD update, protections, TPDOs.
+   last SYNC takes effect now; without one the previous command stays),
+2. ``feedback = plant.sync(cmd, enabled[, elapsed_s])``: the plant integrates up to this
+   SYNC with the torque that was active, applies the new torque, samples the encoders,
+3. ``node.sync_feedback(...)`` for every node: protections, TPDOs; the frames of the SYNC
+   go out together at the end (``send_many`` on uvcan).
 
-The plant interface is ``plant.sync(target_torque_unm: int64[n], enabled: bool[n]) ->
-feedback`` with ``feedback.position_counts`` (int64), ``velocity_counts_per_s``
-(int64), ``torque_actual_nm`` (float64), ``torque_limited`` (bool), plus
-``plant.time_s``. Time in lock-step moves only on SYNC; the wall clock (``clock``) is
-used for heartbeats and the watchdogs only. A real-time plant clock can replace the
-SYNC-driven one in :meth:`Emulator._on_sync` without touching the routing.
+Two clocks for the plant:
+
+* **lock-step** (``lockstep=True``): plant time moves only on SYNC, one cycle period per
+  SYNC, so a run is deterministic and independent of the machine's speed. The wall clock
+  (``clock``) drives heartbeats and the SYNC watchdog (0x2100:03 ms) only.
+* **real time** (``lockstep=False``): plant time follows ``clock``. A SYNC integrates the
+  wall time since the previous plant call (``plant.sync(cmd, enabled, elapsed_s=now - last)``);
+  when no SYNC came for 1.5 nominal periods the loop integrates on its own
+  (``plant.advance(now - last)``), so the robot keeps moving, and coasting, whatever the
+  controller does; a drive that turns its torque off between SYNCs (SYNC watchdog, injected
+  fault, NMT) does so at once. The drives' watchdogs run in real time: 10 SYNC periods
+  without RPDO (0x2100:01), 10 nominal periods 0x1006 without SYNC (0x2100:02).
+
+The plant interface: ``plant.sync(target_torque_unm: int64[n], enabled: bool[n]) -> feedback``
+(real time: a third argument ``elapsed_s`` and ``plant.advance(elapsed_s)``), with
+``feedback.position_counts`` (int64), ``velocity_counts_per_s`` (int64), ``torque_actual_nm``
+(float64), ``torque_limited`` (bool), plus ``plant.time_s``; ``plant.desc`` (optional) gives the
+drive ratings the object dictionary reports (:mod:`plant_emulator.drive.ratings`).
+
+The receive loop polls the bus without sleeping for ``busy_poll_s`` after each frame
+(``busy_poll_s < 0``: always), through uvcan's ``recv_raw`` when the bus is uvcan, so a SYNC
+is answered microseconds after it arrives; waking a sleeping process costs tens of
+microseconds on these machines. Fault injection (:mod:`plant_emulator.faults`) hooks into the
+receive path, the SYNC and the send path only when a plan asks for it.
 """
 
 from __future__ import annotations
 
+import math
+import os
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable
 
@@ -32,7 +54,68 @@ import numpy as np
 from drivers.cia402 import cob
 from drivers.cia402.od import DriveDictionary
 from drivers.units import nm_to_micro_nm
+from drivers.uvcan import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, UVCanBus
 from plant_emulator.drive import DriveNode, NodeReport
+from plant_emulator.drive.ratings import rated_dictionary, ratings_of_plant
+from plant_emulator.faults import FaultPlan, SyncActions
+
+#: Real time: the loop integrates the plant itself after this many nominal periods without SYNC.
+ADVANCE_AFTER_PERIODS = 1.5
+_NOT_PLAIN = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
+# Kinds of routed identifiers.
+_R_RPDO, _R_SYNC, _R_NMT, _R_SDO = range(4)
+
+
+class LatencyHistogram:
+    """Durations in bins (0.25 us up to 2 ms, 25 us up to 200 ms, then one overflow bin):
+    percentiles of runs of any length at a fixed memory and ~0.2 us per sample."""
+
+    FINE_US, FINE_BINS = 0.25, 8000
+    COARSE_US, COARSE_BINS = 25.0, 7920
+
+    def __init__(self) -> None:
+        self.fine = [0] * self.FINE_BINS
+        self.coarse = [0] * self.COARSE_BINS
+        self.overflow = 0
+        self.count = 0
+        self.max_us = 0.0
+        self.sum_us = 0.0
+
+    def add(self, seconds: float) -> None:
+        us = seconds * 1e6
+        if us < 2000.0:
+            self.fine[int(us * 4.0) if us > 0.0 else 0] += 1
+        elif us < 200000.0:
+            self.coarse[int((us - 2000.0) * 0.04)] += 1
+        else:
+            self.overflow += 1
+        self.count += 1
+        self.sum_us += us
+        if us > self.max_us:
+            self.max_us = us
+
+    def percentile(self, p: float) -> float:
+        """Upper edge of the bin holding the p-th percentile [us] (0 without samples)."""
+        if not self.count:
+            return 0.0
+        rank = max(1, math.ceil(p / 100.0 * self.count))
+        seen = 0
+        for i, n in enumerate(self.fine):
+            seen += n
+            if seen >= rank:
+                return min((i + 1) * self.FINE_US, self.max_us)
+        for i, n in enumerate(self.coarse):
+            seen += n
+            if seen >= rank:
+                return min(2000.0 + (i + 1) * self.COARSE_US, self.max_us)
+        return self.max_us
+
+    def summary(self) -> dict:
+        out = {"n": self.count, "mean": self.sum_us / self.count if self.count else 0.0}
+        for name, p in (("p50", 50), ("p90", 90), ("p99", 99), ("p99_9", 99.9)):
+            out[name] = self.percentile(p)
+        out["max"] = self.max_us
+        return out
 
 
 @dataclass
@@ -52,6 +135,21 @@ class EmulatorReport:
     stop_reason: str = ""
     warnings: list[str] = field(default_factory=list)
     nodes: list[NodeReport] = field(default_factory=list)
+    mode: str = "lock-step"
+    cycle_period_s: float = 0.0
+    #: Real time: wall time from the first SYNC to the end (plant time should track it).
+    wall_since_first_sync_s: float = 0.0
+    plant_advances: int = 0  # real time: integrations between SYNCs
+    rpdo_held: int = 0  # SYNCs at which an enabled drive had no new RPDO (all nodes)
+    rpdo_overwritten: int = 0
+    frames_dropped_received: int = 0
+    frames_dropped_sent: int = 0
+    frames_corrupted: int = 0
+    syncs_delayed: int = 0
+    #: Percentile summaries [us]: sync_interval (between SYNC arrivals), processing (SYNC
+    #: received -> its frames handed to the bus), plant (plant.sync), own (processing - plant).
+    timing: dict = field(default_factory=dict)
+    injections: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -63,12 +161,26 @@ class EmulatorReport:
     def format_text(self) -> str:
         lines = [
             f"emulator stopped ({self.stop_reason}) after {self.wall_time_s:.1f} s wall time, "
-            f"{self.plant_time_s:.4f} s plant time, {self.syncs} SYNC",
+            f"{self.plant_time_s:.4f} s plant time, {self.syncs} SYNC ({self.mode})",
             f"frames: {self.frames_received} received, {self.frames_sent} sent, "
             f"{self.send_failures} send failures",
             f"bus-level bad traffic: unknown id {self.unknown_id}, extended id {self.extended_id}, "
             f"error frames {self.error_frames}, RTR to unknown id {self.remote_unknown}",
         ]
+        if self.mode == "real time" and self.syncs:
+            lag = self.wall_since_first_sync_s - self.plant_time_s
+            lines.append(
+                f"real time: plant time {self.plant_time_s:.4f} s over {self.wall_since_first_sync_s:.4f} s "
+                f"of wall time since the first SYNC (behind by {lag * 1e3:.3f} ms), "
+                f"{self.plant_advances} integrations between SYNCs")
+        lines.append(f"commands: {self.rpdo_held} SYNC with no new RPDO for an enabled drive (previous "
+                     f"command held), {self.rpdo_overwritten} RPDO replaced before their SYNC")
+        for name, label in (("sync_interval", "SYNC interval"), ("processing", "SYNC processing"),
+                            ("plant", "  of which plant"), ("own", "  emulator's own")):
+            t = self.timing.get(name)
+            if t and t["n"]:
+                lines.append(f"{label} [us]: p50 {t['p50']:.1f}, p90 {t['p90']:.1f}, p99 {t['p99']:.1f}, "
+                             f"p99.9 {t['p99_9']:.1f}, max {t['max']:.1f} (n {t['n']})")
         for n in self.nodes:
             t = n.traffic
             lines.append(
@@ -81,42 +193,100 @@ class EmulatorReport:
                 f"RTR {t.rtr}, ignored in STOPPED {t.ignored_in_stopped}")
             for f in n.faults:
                 lines.append(f"  fault at {f.time_s:.3f} s: EMCY 0x{f.emcy_code:04X} {f.text}")
+        if self.injections:
+            lines.append(f"fault injection: {self.frames_dropped_received} frames dropped received, "
+                         f"{self.frames_dropped_sent} dropped sent, {self.frames_corrupted} corrupted, "
+                         f"{self.syncs_delayed} SYNC answered late")
+            for inj in self.injections:
+                when = "" if inj["first_s"] is None else (
+                    f", first at {inj['first_s']:.4f} s" + (f", last at {inj['last_s']:.4f} s"
+                                                             if inj["fired"] > 1 else ""))
+                frames = f", {inj['frames']} frames" if "frames" in inj else ""
+                lines.append(f"  {inj['spec']}: fired {inj['fired']} time(s){frames}{when}")
         lines.extend(f"warning: {w}" for w in self.warnings)
         return "\n".join(lines)
 
 
 class Emulator:
-    """Emulated drives on a python-can bus, around one shared plant (lock-step mode)."""
+    """Emulated drives on a python-can bus, around one shared plant (see the module docstring).
+
+    :param lockstep: plant time per SYNC (True) or wall-clock plant time (False).
+    :param cycle_period_s: nominal SYNC period; default ``plant.cycle_period_s``, else 0x1006.
+    :param busy_poll_s: after each frame, poll the bus without sleeping this long (< 0: always).
+    :param faults: a :class:`~plant_emulator.faults.FaultPlan` (None: no injection).
+    :param exit: what an injected power loss calls with the exit status (``os._exit``).
+    """
 
     def __init__(self, bus: can.BusABC, plant, *, node_ids: Iterable[int] = (1, 2, 3, 4),
                  eds_path: str | None = None, lockstep: bool = True,
                  clock: Callable[[], float] = time.monotonic, poll_interval_s: float = 1e-3,
-                 recv_timeout_s: float = 0.02):
-        if not lockstep:
-            raise NotImplementedError(
-                "the real-time plant clock is not part of this emulator yet; run in lock-step mode")
+                 recv_timeout_s: float = 0.02, busy_poll_s: float = 0.0,
+                 cycle_period_s: float | None = None, faults: FaultPlan | None = None,
+                 exit: Callable[[int], None] = os._exit):
+        if not lockstep and not callable(getattr(plant, "advance", None)):
+            raise ValueError(
+                f"real-time mode needs a plant with advance(elapsed_s) and sync(..., elapsed_s); "
+                f"{type(plant).__name__} has no advance(): run it in lock-step mode")
         self.bus = bus
         self.plant = plant
         self.clock = clock
         self.lockstep = lockstep
-        self.poll_interval_s = poll_interval_s
         self.recv_timeout_s = recv_timeout_s
-        self.report_data = EmulatorReport()
+        self.busy_poll_s = busy_poll_s
+        self.faults = faults if faults else None
+        self._exit = exit
+        self.report_data = EmulatorReport(mode="lock-step" if lockstep else "real time")
+        ratings = ratings_of_plant(plant)
         self.nodes = [DriveNode(nid, self._send, lockstep=lockstep,
-                                dictionary=DriveDictionary.from_eds(eds_path, nid))
+                                dictionary=rated_dictionary(DriveDictionary.from_eds(eds_path, nid), ratings))
                       for nid in node_ids]
         n = len(self.nodes)
+        self._index_of = {node.node_id: i for i, node in enumerate(self.nodes)}
+        period = cycle_period_s or getattr(plant, "cycle_period_s", None)
+        if not period:
+            period = int(self.nodes[0].read(0x1006)) * 1e-6 or 1e-4
+        self.cycle_period_s = float(period)
+        self.report_data.cycle_period_s = self.cycle_period_s
+        self.poll_interval_s = poll_interval_s if lockstep else min(poll_interval_s, self.cycle_period_s)
         self._cmd = np.zeros(n, np.int64)
         self._enabled = np.zeros(n, bool)
         self._stop_requested = False
         self._stop_reason = ""
-        self._next_poll = -float("inf")
+        self._dead = False
+        self._next_poll = -math.inf
         self._routing_key: tuple[int, ...] = ()
+        self._route: dict[int, tuple] = {}
         self._sync_ids: dict[int, list[int]] = {}
-        self._owner: dict[int, DriveNode] = {}
         self._started = False
         self._t0 = 0.0
         self._period_checked = False
+        # sending: frames of a SYNC are collected and go out together
+        self._batch: list[tuple[int, bytes]] | None = None
+        self._held: deque[tuple[float, list[tuple[int, bytes]]]] = deque()
+        self._uvcan = isinstance(bus, UVCanBus)
+        self._msg_pool: list[can.Message] = []
+        # real-time plant clock
+        self._plant_started = False
+        self._plant_last = 0.0
+        self._first_sync = 0.0
+        self._advance_after_s = ADVANCE_AFTER_PERIODS * self.cycle_period_s
+        # timing statistics
+        self._last_sync_arrival = None
+        self.sync_interval = LatencyHistogram()
+        self.processing = LatencyHistogram()
+        self.plant_time = LatencyHistogram()
+        self.own_time = LatencyHistogram()
+        # run() parameters (service() checks them)
+        self._deadline = math.inf
+        self._max_syncs = math.inf
+        self._stop_condition: Callable[[], bool] | None = None
+        self._progress: Callable[[EmulatorReport], None] | None = None
+        self._progress_interval_s = 5.0
+        self._next_progress = math.inf
+        self._frozen: dict[int, int] = {}  # node index -> frozen position [counts]
+        self._next_service = -math.inf  # when service() is next due (run() loop)
+        # Received frames need no look by the fault plan (run() may take the RPDO shortcut).
+        self._rx_plain = self.faults is None or not self.faults.drops_received
         # The unit kernels compile (or load from numba's cache) on first call; do it now
         # rather than inside the first SYNC, where it would stall the heartbeats.
         nm_to_micro_nm(0.0)
@@ -144,107 +314,281 @@ class Emulator:
         """Serve the bus until stopped; returns the end report.
 
         Stops on :meth:`request_stop` (SIGINT/SIGTERM in ``edcal emulate``), after
-        ``duration_s`` of wall time, after ``max_syncs`` SYNC, or when ``stop()`` is true.
+        ``duration_s`` of wall time, after ``max_syncs`` SYNC, or when ``stop()`` is true
+        (checked every poll interval).
         """
         if not self._started:
             self.start()
-        deadline = self._t0 + duration_s if duration_s is not None else float("inf")
-        next_progress = self.clock() + progress_interval_s
-        while not self._stop_requested:
-            msg = self.bus.recv(timeout=self.recv_timeout_s)
-            now = self.clock()
-            if msg is not None:
-                self.handle(msg, now)
-            if now >= self._next_poll:
-                self.poll(now)
-                if progress is not None and now >= next_progress:
-                    next_progress = now + progress_interval_s
-                    r = self.report_data
-                    r.plant_time_s = float(getattr(self.plant, "time_s", 0.0))
-                    progress(r)
-            if now >= deadline:
-                self.request_stop("duration reached")
-            elif max_syncs is not None and self.report_data.syncs >= max_syncs:
-                self.request_stop(f"{max_syncs} SYNC served")
-            elif stop is not None and stop():
-                self.request_stop("stop condition")
+        clock = self.clock
+        self._deadline = self._t0 + duration_s if duration_s is not None else math.inf
+        self._max_syncs = max_syncs if max_syncs is not None else math.inf
+        self._stop_condition = stop
+        self._progress = progress
+        self._progress_interval_s = progress_interval_s
+        self._next_progress = clock() + progress_interval_s
+        if self.report_data.syncs >= self._max_syncs:
+            self.request_stop(f"{max_syncs} SYNC served")
+        receive = self.bus.recv_raw if self._uvcan else self._receive_message
+        dispatch = self._dispatch
+        report = self.report_data
+        busy = self.busy_poll_s
+        spin_always = busy < 0
+        spin_until = -math.inf
+        cap = self.recv_timeout_s
+        now = clock()
+        self._next_service = self.service(now)
+        try:
+            while not self._stop_requested:
+                if spin_always or now < spin_until:
+                    frame = receive(0.0)
+                else:
+                    frame = receive(min(cap, max(0.0, self._next_service - now)))
+                now = clock()
+                if frame is not None:
+                    cob_id, flags, data = frame
+                    route = self._route.get(cob_id)
+                    if route is not None and route[0] == _R_RPDO and not flags and self._rx_plain:
+                        # the cyclic case of _dispatch, inlined
+                        report.frames_received += 1
+                        route[1].on_rpdo(route[2], data, now)
+                    else:
+                        dispatch(cob_id, flags, data, now)
+                    if busy > 0:
+                        spin_until = now + busy
+                    if now < self._next_service:
+                        continue  # take the next frame before anything else
+                if now >= self._next_service:
+                    self._next_service = self.service(now)
+        except can.CanError as exc:
+            self.request_stop(f"bus error: {exc}")
         return self.report()
 
+    def service(self, now: float) -> float:
+        """Work between frames: held frames due, the real-time plant clock, the nodes' timers,
+        time-triggered injections, progress and stop conditions. Returns when it is next due."""
+        held = self._held
+        while held and now >= held[0][0]:
+            self._transmit(held.popleft()[1])
+        next_due = self._next_poll
+        if not self.lockstep and self._plant_started:
+            due = self._plant_last + self._advance_after_s
+            if now >= due:
+                self._advance_plant(now)
+                due = now + self._advance_after_s
+            next_due = min(next_due, due)
+        if now >= self._next_poll:
+            self.poll(now)
+            if not self.lockstep:
+                plan = self.faults
+                if plan is not None and plan.acts_between_syncs:
+                    for inj in plan.due_between_syncs(now - self._t0):
+                        self._apply_injection(inj, now)
+                self._torque_off_between_syncs(now)
+            if now >= self._deadline:
+                self.request_stop("duration reached")
+            elif self._stop_condition is not None and self._stop_condition():
+                self.request_stop("stop condition")
+            if self._progress is not None and now >= self._next_progress:
+                self._next_progress = now + self._progress_interval_s
+                self._progress(self._refresh_report_numbers(now))
+            next_due = min(self._next_poll, next_due)
+        if held:
+            next_due = min(next_due, held[0][0])
+        return next_due
+
     def poll(self, now: float) -> None:
+        """The nodes' timers (heartbeat, SDO timeout, SYNC watchdog, event TPDOs)."""
         self._next_poll = now + self.poll_interval_s
         for node in self.nodes:
             node.poll(now)
         self._refresh_routing()
 
-    # ------------------------------------------------------------------ frames
+    # ------------------------------------------------------------------ receiving
+
+    def _receive_message(self, timeout: float):
+        msg = self.bus.recv(timeout=timeout)
+        if msg is None:
+            return None
+        return _frame_of(msg)
 
     def handle(self, msg: can.Message, now: float | None = None) -> None:
         """Route one received frame. Bad frames are counted, never raised."""
-        now = self.clock() if now is None else now
+        cob_id, flags, data = _frame_of(msg)
+        self._dispatch(cob_id, flags, data, self.clock() if now is None else now)
+
+    def _dispatch(self, cob_id: int, flags: int, data, now: float) -> None:
         r = self.report_data
         r.frames_received += 1
-        if msg.is_error_frame:
+        plan = self.faults
+        if plan is not None and plan.drops_received and plan.drop_received(cob_id, r.syncs, self._fault_time(now)):
+            r.frames_dropped_received += 1
+            return
+        if not flags & _NOT_PLAIN:
+            route = self._route.get(cob_id)
+            if route is not None:
+                kind = route[0]
+                if kind == _R_RPDO:
+                    route[1].on_rpdo(route[2], data, now)
+                    return
+                if kind == _R_SYNC:
+                    if len(data) != 0:
+                        # CiA 301: SYNC is empty unless a SYNC counter (0x1019) is configured;
+                        # this drive has none.
+                        for i in route[1]:
+                            self.nodes[i].traffic.sync_wrong_length += 1
+                        return
+                    self._on_sync(route[1], now)
+                    return
+                if kind == _R_NMT:
+                    for node in self.nodes:
+                        node.on_nmt(data, now)
+                else:
+                    route[1].on_frame(cob_id, data, now)
+                self._refresh_routing()
+                if not self.lockstep:
+                    self._torque_off_between_syncs(now)
+                return
+            r.unknown_id += 1
+            return
+        self._dispatch_special(cob_id, flags, data, now)
+
+    def _dispatch_special(self, cob_id: int, flags: int, data, now: float) -> None:
+        """Error, extended and remote frames (rare: counted, the RTR ones by their node)."""
+        r = self.report_data
+        if flags & FLAG_ERROR:
             r.error_frames += 1
             return
-        if msg.is_extended_id:
+        if flags & FLAG_EXTENDED:
             r.extended_id += 1
             return
-        cob_id = msg.arbitration_id
-        data = msg.data if not msg.is_remote_frame else b""
         if cob_id == cob.NMT:
             for node in self.nodes:
-                node.on_nmt(data, now)
+                node.on_nmt(b"", now)
             self._refresh_routing()
             return
         if cob_id in self._sync_ids:
-            if msg.is_remote_frame or len(data) != 0:
-                # CiA 301: SYNC is empty unless a SYNC counter (0x1019) is configured; this
-                # drive has none.
-                for i in self._sync_ids[cob_id]:
-                    self.nodes[i].traffic.sync_wrong_length += 1
-                return
-            self._on_sync(self._sync_ids[cob_id], now)
+            for i in self._sync_ids[cob_id]:
+                self.nodes[i].traffic.sync_wrong_length += 1
             return
-        owner = self._owner.get(cob_id)
-        if owner is None:
-            # Remote requests for a node's TPDO identifier are the node's to count.
-            if msg.is_remote_frame:
-                for node in self.nodes:
-                    if node.on_frame(cob_id, data, now, is_remote=True):
-                        break
-                else:
-                    r.remote_unknown += 1
-            else:
-                r.unknown_id += 1
+        route = self._route.get(cob_id)
+        if route is not None:
+            node = route[1]
+            node.on_frame(cob_id, b"", now, is_remote=True)
             return
-        owner.on_frame(cob_id, data, now, is_remote=msg.is_remote_frame)
-        self._refresh_routing()
+        # Remote requests for a node's TPDO identifier are the node's to count.
+        for node in self.nodes:
+            if node.on_frame(cob_id, b"", now, is_remote=True):
+                break
+        else:
+            r.remote_unknown += 1
+
+    # ------------------------------------------------------------------ SYNC
 
     def _on_sync(self, node_indices: list[int], now: float) -> None:
+        clock = self.clock
         r = self.report_data
         r.syncs += 1
+        k = r.syncs
         if not self._period_checked:
             self._check_period()
+        last = self._last_sync_arrival
+        if last is not None:
+            self.sync_interval.add(now - last)
+        self._last_sync_arrival = now
+        self._batch = batch = []
+        try:
+            plant_s, acts = self._sync_cycle(node_indices, now, k)
+        finally:
+            self._batch = None
+        plan = self.faults
+        if acts is not None or (plan is not None and plan.acts_on_sent):
+            self._flush_injected(batch, acts, k, now)
+        elif batch:
+            self._transmit(batch)
+        done = clock() - now
+        self.processing.add(done)
+        self.plant_time.add(plant_s)
+        self.own_time.add(done - plant_s)
+        if k >= self._max_syncs:
+            self.request_stop(f"{k} SYNC served")
+
+    def _sync_cycle(self, node_indices: list[int], now: float, k: int) -> tuple[float, SyncActions | None]:
+        """Commands, plant, injections due, feedback (the frames go into ``self._batch``)."""
+        clock = self.clock
         nodes = self.nodes
         cmd, enabled = self._cmd, self._enabled
         for i in node_indices:
             cmd[i], enabled[i] = nodes[i].sync_command(now)
-        fb = self.plant.sync(cmd, enabled)
-        pos, vel = fb.position_counts, fb.velocity_counts_per_s
-        tq, lim = fb.torque_actual_nm, fb.torque_limited
+        plant = self.plant
+        t_plant = clock()
+        if self.lockstep:
+            fb = plant.sync(cmd, enabled)
+        else:
+            if self._plant_started:
+                elapsed = now - self._plant_last
+            else:
+                elapsed = self.cycle_period_s  # the first SYNC only applies and samples
+                self._plant_started = True
+                self._first_sync = now
+            self._plant_last = now
+            fb = plant.sync(cmd, enabled, elapsed if elapsed > 0.0 else 1e-12)
+        plant_s = clock() - t_plant
+        pos = fb.position_counts.tolist()
+        vel = fb.velocity_counts_per_s.tolist()
+        tq = fb.torque_actual_nm.tolist()
+        lim = fb.torque_limited.tolist()
+        acts = None
+        plan = self.faults
+        if plan is not None and plan.acts_at_sync:
+            acts = plan.at_sync(k, self._fault_time(now))
+            if acts is not None:
+                self._apply_sync_actions(acts, pos, now)
+        if self._frozen:
+            for i, p in self._frozen.items():
+                pos[i] = p
+                vel[i] = 0
         for i in node_indices:
-            nodes[i].sync_feedback(int(pos[i]), int(vel[i]), float(tq[i]), bool(lim[i]), now)
+            nodes[i].sync_feedback(pos[i], vel[i], tq[i], lim[i], now)
+        return plant_s, acts
+
+    def _advance_plant(self, now: float) -> None:
+        """Real time, no SYNC for a while: integrate up to ``now`` under the active command."""
+        self.plant.advance(now - self._plant_last)
+        self._plant_last = now
+        self.report_data.plant_advances += 1
+
+    def _torque_off_between_syncs(self, now: float) -> None:
+        """Real time: a drive that switched its power stage off since the last SYNC (watchdog,
+        fault, NMT, SDO) stops applying torque now, not at the next SYNC."""
+        if not self._plant_started:
+            return
+        cmd, enabled = self._cmd, self._enabled
+        changed = False
+        for i, node in enumerate(self.nodes):
+            if enabled[i] and not node.torque_enabled:
+                cmd[i] = 0
+                enabled[i] = False
+                changed = True
+        if changed:
+            # Integrate to now with the old command, then apply the new one (the samples
+            # this takes are not sent: the next SYNC's velocity covers the time since).
+            self.plant.sync(cmd, enabled, max(now - self._plant_last, 1e-12))
+            self._plant_last = now
 
     def _check_period(self) -> None:
         self._period_checked = True
-        plant_period = getattr(self.plant, "cycle_period_s", None)
-        if plant_period is None:
-            return
+        plant_period = getattr(self.plant, "cycle_period_s", None) or self.cycle_period_s
         od_period_us = int(self.nodes[0].read(0x1006))
         if od_period_us and abs(od_period_us * 1e-6 - plant_period) > 1e-9:
-            self.report_data.warnings.append(
-                f"the master set the cycle period 0x1006 to {od_period_us} us but the plant integrates "
-                f"{plant_period * 1e6:.0f} us per SYNC: plant time is not bus time")
+            if self.lockstep:
+                self.report_data.warnings.append(
+                    f"the master set the cycle period 0x1006 to {od_period_us} us but the plant integrates "
+                    f"{plant_period * 1e6:.0f} us per SYNC: plant time is not bus time")
+            else:
+                self.report_data.warnings.append(
+                    f"the master set the cycle period 0x1006 to {od_period_us} us but the emulator was "
+                    f"started for {plant_period * 1e6:.0f} us (its between-SYNC integration and "
+                    f"timer granularity follow that)")
 
     def _refresh_routing(self) -> None:
         key = tuple(n.routing_version for n in self.nodes)
@@ -252,27 +596,160 @@ class Emulator:
             return
         self._routing_key = key
         sync_ids: dict[int, list[int]] = {}
-        owner: dict[int, DriveNode] = {}
+        route: dict[int, tuple] = {}
         for i, node in enumerate(self.nodes):
             sync_ids.setdefault(node.sync_cob_id, []).append(i)
-            for cob_id in node.receive_ids():
-                owner[cob_id] = node
+            for cob_id, channel in node.receive_routes():
+                route[cob_id] = (_R_SDO, node) if channel is None else (_R_RPDO, node, channel)
+        for cob_id, indices in sync_ids.items():
+            route[cob_id] = (_R_SYNC, indices)
+        route[cob.NMT] = (_R_NMT,)  # NMT first, SYNC second, then the nodes' own (as CiA 301 ranks them)
         self._sync_ids = sync_ids
-        self._owner = owner
+        self._route = route
+
+    # ------------------------------------------------------------------ fault injection
+
+    def _fault_time(self, now: float) -> float:
+        """The time injections are scheduled in: plant time (lock-step), wall time since start."""
+        if self.lockstep:
+            return float(getattr(self.plant, "time_s", 0.0))
+        return now - self._t0
+
+    def _apply_sync_actions(self, acts: SyncActions, pos: list[int], now: float) -> None:
+        if acts.die is not None:
+            self._power_loss(acts.die)
+            return
+        for inj in acts.faults:
+            self._apply_injection(inj, now)
+        for inj in acts.freeze:
+            self._frozen[inj.joint] = pos[inj.joint]
+        for inj in acts.thaw:
+            self._frozen.pop(inj.joint, None)
+
+    def _apply_injection(self, inj, now: float) -> None:
+        """A drive fault or power loss (at a SYNC or, in real time, between SYNCs)."""
+        if inj.kind == "die":
+            self._power_loss(inj)
+            return
+        node = self.nodes[self._index_of[inj.node]]
+        node.inject_fault(inj.code, f"injected fault ({inj.spec})")
+
+    def _power_loss(self, inj) -> None:
+        self._dead = True
+        self._batch = None
+        self._held.clear()
+        try:
+            os.write(2, f"emulate: injected power loss ({inj.spec}): exiting with status {inj.status}, "
+                        "no goodbye frames\n".encode())
+        except OSError:
+            pass
+        self._exit(inj.status)
+        # Only reached when ``exit`` returns (tests): the drives stay silent from now on.
+        self.request_stop(f"power loss injected ({inj.spec})")
+
+    def _flush_injected(self, batch: list[tuple[int, bytes]], acts: SyncActions | None, k: int,
+                        now: float) -> None:
+        plan = self.faults
+        corrupt = []
+        if acts is not None:
+            for inj in acts.corrupt:
+                nodes = self.nodes if inj.node is None else [self.nodes[self._index_of[inj.node]]]
+                ids = frozenset(c.cob_id for node in nodes for c in node._sync_tpdos)
+                corrupt.append((inj, ids))
+        t = self._fault_time(now)
+        before = sum(i.frames for i, _ in corrupt)
+        sent = plan.outgoing(batch, k, t, corrupt)
+        r = self.report_data
+        r.frames_corrupted += sum(i.frames for i, _ in corrupt) - before
+        r.frames_dropped_sent += len(batch) - len(sent)
+        if acts is not None and acts.delay is not None and sent:
+            acts.delay.note(t, len(sent))
+            r.syncs_delayed += 1
+            release = now + acts.delay.delay_s
+            self._held.append((release, sent))
+            if release < self._next_service:
+                self._next_service = release
+            return
+        if sent:
+            self._transmit(sent)
+
+    # ------------------------------------------------------------------ sending
 
     def _send(self, cob_id: int, data: bytes) -> None:
+        """What the nodes send through: collected during a SYNC, else sent at once."""
+        batch = self._batch
+        if batch is not None:
+            batch.append((cob_id, data))
+            return
+        frames = [(cob_id, data)]
+        plan = self.faults
+        if plan is not None and plan.acts_on_sent:
+            frames = plan.outgoing(frames, self.report_data.syncs, self._fault_time(self.clock()))
+            self.report_data.frames_dropped_sent += 1 - len(frames)
+        if frames:
+            self._transmit(frames)
+
+    def _transmit(self, frames: list[tuple[int, bytes]]) -> None:
+        if self._dead:
+            return
+        r = self.report_data
+        bus = self.bus
         try:
-            self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
-            self.report_data.frames_sent += 1
+            if self._uvcan:
+                if len(frames) == 1:
+                    bus.send_raw(frames[0][0], frames[0][1])
+                else:
+                    pool = self._msg_pool
+                    while len(pool) < len(frames):
+                        pool.append(can.Message(is_extended_id=False))
+                    msgs = pool[:len(frames)]
+                    for m, (cob_id, data) in zip(msgs, frames):
+                        m.arbitration_id = cob_id
+                        m.data = data
+                        m.dlc = len(data)
+                    bus.send_many(msgs)
+                r.frames_sent += len(frames)
+                return
         except can.CanError:
-            self.report_data.send_failures += 1
+            r.send_failures += len(frames)
+            return
+        for cob_id, data in frames:
+            try:
+                bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+                r.frames_sent += 1
+            except can.CanError:
+                r.send_failures += 1
 
     # ------------------------------------------------------------------ report
 
-    def report(self) -> EmulatorReport:
+    def _refresh_report_numbers(self, now: float) -> EmulatorReport:
         r = self.report_data
-        r.wall_time_s = self.clock() - self._t0 if self._started else 0.0
         r.plant_time_s = float(getattr(self.plant, "time_s", 0.0))
+        r.wall_time_s = now - self._t0 if self._started else 0.0
+        r.wall_since_first_sync_s = (now - self._first_sync) if self._plant_started else 0.0
+        return r
+
+    def report(self) -> EmulatorReport:
+        r = self._refresh_report_numbers(self.clock())
+        if self.lockstep:
+            r.wall_since_first_sync_s = 0.0
         r.stop_reason = self._stop_reason or r.stop_reason
         r.nodes = [n.report() for n in self.nodes]
+        r.rpdo_held = sum(n.traffic.rpdo_held for n in r.nodes)
+        r.rpdo_overwritten = sum(n.traffic.rpdo_overwritten for n in r.nodes)
+        r.timing = {"sync_interval": self.sync_interval.summary(), "processing": self.processing.summary(),
+                    "plant": self.plant_time.summary(), "own": self.own_time.summary()}
+        r.injections = self.faults.report() if self.faults is not None else []
         return r
+
+
+def _frame_of(msg: can.Message) -> tuple[int, int, bytes | bytearray]:
+    """(identifier, uvcan-style flags, data) of a python-can message."""
+    flags = 0
+    if msg.is_extended_id:
+        flags |= FLAG_EXTENDED
+    if msg.is_remote_frame:
+        flags |= FLAG_REMOTE
+    if msg.is_error_frame:
+        flags |= FLAG_ERROR
+    return msg.arbitration_id, flags, (msg.data if not msg.is_remote_frame else b"")

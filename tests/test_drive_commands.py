@@ -7,9 +7,15 @@ import pytest
 from edcal.cli import main
 
 
-def test_emulate_requires_lockstep(capsys):
-    assert main(["emulate", "--interface", "virtual", "--channel", "x", "--plant", "bench"]) == 2
-    assert "--lockstep" in capsys.readouterr().err
+def test_emulate_without_lockstep_runs_in_real_time(capsys, tmp_path):
+    out = tmp_path / "r.json"
+    assert main(["emulate", "--interface", "virtual", "--channel", "rt0", "--plant", "bench",
+                 "--duration", "0.2", "--busy-poll-us", "0", "--quiet", "--json", str(out)]) == 0
+    import json
+
+    report = json.loads(out.read_text())
+    assert report["mode"] == "real time" and report["stop_reason"] == "duration reached"
+    assert set(report["timing"]) == {"sync_interval", "processing", "plant", "own"}
 
 
 @pytest.mark.parametrize("argv,needle", [
@@ -20,6 +26,12 @@ def test_emulate_requires_lockstep(capsys):
      "no such file"),
     (["emulate", "--interface", "no-such-interface", "--channel", "x", "--lockstep", "--plant", "bench"],
      "cannot open CAN interface"),
+    (["emulate", "--interface", "virtual", "--channel", "x", "--plant", "bench", "--inject", "explode:at=1"],
+     "unknown kind 'explode'"),
+    (["emulate", "--interface", "virtual", "--channel", "x", "--plant", "bench", "--inject", "fault:node=9,at=1"],
+     "node must be one of the emulated node ids"),
+    (["emulate", "--interface", "virtual", "--channel", "x", "--plant", "bench", "--cpu", "999"], "--cpu 999"),
+    (["emulate", "--interface", "virtual", "--channel", "x", "--nodes", "1,2"], "4 joints"),
     (["scan", "--interface", "virtual", "--channel", "x", "--nodes", "a,b"], "--nodes"),
     (["scan", "--interface", "no-such-interface", "--channel", "x"], "cannot open CAN interface"),
 ])

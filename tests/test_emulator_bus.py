@@ -163,8 +163,8 @@ def test_run_stops_on_request_and_on_sync_count(wire):
     assert report.syncs == 3 and "3 SYNC" in report.stop_reason
 
 
-def test_real_time_mode_is_refused_explicitly(wire):
-    with pytest.raises(NotImplementedError, match="lock-step"):
+def test_real_time_mode_needs_a_plant_that_can_follow_the_clock(wire):
+    with pytest.raises(ValueError, match="advance.*lock-step"):
         Emulator(wire.emu_bus, RecordingPlant(), lockstep=False)
 
 

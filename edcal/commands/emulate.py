@@ -4,29 +4,47 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import signal
 import sys
+import textwrap
 from pathlib import Path
 
 from dualv.errors import UserError
 
+#: Default busy polling after each frame in lock-step [us]: a lock-step master answers within
+#: tens of microseconds, and waking a sleeping process costs 10-76 us on these machines.
+LOCKSTEP_BUSY_POLL_US = 2000.0
+
 
 def register(subparsers) -> None:
+    from plant_emulator.faults import GRAMMAR
+
     p = subparsers.add_parser(
         "emulate", help="emulate the four CiA 402 drives and the robot on a CAN bus",
-        description=(
+        description=textwrap.fill(
             "Answer on a CAN bus exactly like the Dual-V's four servo drives (CANopen CiA 301 + "
-            "CiA 402, node ids 1..4, object dictionary from drivers/data/edcal_drive.eds) and "
-            "integrate the robot's dynamics. In lock-step mode the plant's time advances one "
-            "cycle period per SYNC, so a run is deterministic whatever the machine's speed. "
-            "Stops on Ctrl-C / SIGTERM (or --duration) and prints an end report: frames, "
-            "faults, and bad traffic per kind."),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+            "CiA 402, node ids 1..4, object dictionary from drivers/data/edcal_drive.eds, ratings "
+            "from the robot description) and integrate the robot's dynamics. With --lockstep the "
+            "plant's time advances one cycle period per SYNC, so a run is deterministic whatever "
+            "the machine's speed. Without it the plant's time follows the wall clock: each SYNC "
+            "integrates the time since the previous one, the robot keeps moving (and coasting) "
+            "between SYNCs, a late master's drives keep the last torque, and the drives' RPDO and "
+            "SYNC watchdogs run in real time; the process then polls the bus without sleeping "
+            "(it takes a core; pin it with --cpu). Stops on Ctrl-C / SIGTERM (or --duration) and "
+            "prints an end report: frames, faults, bad traffic per kind, SYNC timing, injections.", 88),
+        epilog=GRAMMAR + "\n\nexamples:\n"
+               "  edcal emulate --interface uvcan --channel vcan0 --lockstep\n"
+               "  edcal emulate --interface uvcan --channel vcan0 --cpu 1 --json report.json\n"
+               "  edcal emulate --interface uvcan --channel vcan0 --lockstep --inject fault:node=2,at=1.5 \\\n"
+               "      --inject drop:dir=tx,p=0.01,ids=tpdo2 --seed 7",
+        formatter_class=_Formatter)
     p.add_argument("--interface", required=True, help="python-can interface (socketcan, uvcan, virtual, ...)")
     p.add_argument("--channel", required=True, help="python-can channel (e.g. vcan0)")
     p.add_argument("--lockstep", action="store_true",
-                   help="advance the plant by one cycle period per SYNC (required for now: the "
-                        "real-time plant clock is not available yet)")
+                   help="advance the plant by one cycle period per SYNC (default: real time, the plant "
+                        "follows the wall clock)")
     p.add_argument("--scenario", default="nominal", choices=("nominal", "payload"),
                    help="plant scenario (payload: 4 kg, 0.025 kg m^2 at the platform)")
     p.add_argument("--robot", default=None, help="robot description TOML (default: the shipped one)")
@@ -34,13 +52,34 @@ def register(subparsers) -> None:
                    help="robot: the Dual-V rigid-body plant; bench: four independent joint inertias "
                         "(bus tests, no robot model)")
     p.add_argument("--cycle-period-us", type=int, default=100,
-                   help="plant integration step per SYNC [us]; should equal what the master writes to 0x1006")
+                   help="nominal SYNC period [us]: the plant's step per SYNC in lock-step, its "
+                        "integration step in real time; should equal what the master writes to 0x1006")
+    p.add_argument("--substeps", type=int, default=1,
+                   help="robot plant: integration sub-steps per cycle period")
     p.add_argument("--nodes", default="1,2,3,4", help="node ids to emulate, joint order")
     p.add_argument("--duration", type=float, default=None, help="stop after this many wall-clock seconds")
+    p.add_argument("--cpu", type=int, default=None, metavar="N",
+                   help="pin the process to CPU N (the controller should run on another one)")
+    p.add_argument("--busy-poll-us", type=float, default=None, metavar="US",
+                   help="after each frame, poll the bus this long without sleeping; negative: always "
+                        f"(default: always in real time, {LOCKSTEP_BUSY_POLL_US:.0f} us in lock-step)")
+    p.add_argument("--inject", action="append", default=[], metavar="SPEC",
+                   help="inject a fault (repeatable); SPEC grammar below")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random choices of --inject (drops, garbage)")
     p.add_argument("--json", metavar="PATH", default=None,
                    help="also write the end report as JSON to PATH ('-' for stdout)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=run)
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults in the option help (where there is one to show), the epilog as written."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or action.default == [] \
+                or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
 
 
 def _build_plant(args: argparse.Namespace, n: int):
@@ -49,45 +88,77 @@ def _build_plant(args: argparse.Namespace, n: int):
         from plant_emulator.drive.bench_plant import BenchPlant
 
         return BenchPlant(period, n=n)
+    if n != 4:
+        raise UserError(f"--nodes: the robot plant has 4 joints, got {n} node ids; use --plant bench")
     try:
         from plant_emulator.plant import build_plant
     except ImportError as exc:
         raise UserError(f"the robot plant is not available ({exc}); use --plant bench") from exc
     if args.robot is not None and not Path(args.robot).is_file():
         raise UserError(f"--robot {args.robot}: no such file")
-    return build_plant(args.robot, args.scenario, period)
+    return build_plant(args.robot, args.scenario, period, substeps=args.substeps)
+
+
+def _pin(cpu: int) -> None:
+    try:
+        allowed = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        raise UserError("--cpu: this system cannot pin a process to a CPU") from None
+    if cpu not in allowed:
+        raise UserError(f"--cpu {cpu}: this process may run on CPUs {allowed} only")
+    os.sched_setaffinity(0, {cpu})
 
 
 def run(args: argparse.Namespace) -> int:
     from drivers.cia402.master import open_bus
     from plant_emulator.emulator import Emulator
+    from plant_emulator.faults import FaultPlan
 
-    if not args.lockstep:
-        raise UserError("only lock-step mode is available for now: add --lockstep")
     if args.cycle_period_us <= 0:
         raise UserError(f"--cycle-period-us must be > 0, got {args.cycle_period_us}")
-    if args.duration is not None and args.duration <= 0:
+    if args.substeps < 1:
+        raise UserError(f"--substeps must be >= 1, got {args.substeps}")
+    if args.duration is not None and not args.duration > 0:
         raise UserError(f"--duration must be > 0 seconds, got {args.duration}")
+    if args.busy_poll_us is not None and not math.isfinite(args.busy_poll_us):
+        raise UserError("--busy-poll-us must be a number of microseconds (negative: always)")
     try:
         node_ids = [int(x, 0) for x in args.nodes.split(",") if x.strip()]
     except ValueError:
         raise UserError(f"--nodes must be comma-separated node ids such as 1,2,3,4, got '{args.nodes}'") from None
     if not node_ids or any(not 1 <= n <= 127 for n in node_ids):
         raise UserError(f"--nodes: CANopen node ids are 1..127, got '{args.nodes}'")
+    if len(set(node_ids)) != len(node_ids):
+        raise UserError(f"--nodes: each node id once, got '{args.nodes}'")
+    plan = FaultPlan.parse(args.inject, seed=args.seed, node_ids=node_ids)
+    if args.cpu is not None:
+        _pin(args.cpu)
+    lockstep = bool(args.lockstep)
+    busy_us = args.busy_poll_us if args.busy_poll_us is not None else (LOCKSTEP_BUSY_POLL_US if lockstep else -1.0)
     plant = _build_plant(args, len(node_ids))
     bus = open_bus(args.interface, args.channel)
+    mode = "lock-step" if lockstep else "real time"
     try:
-        emulator = Emulator(bus, plant, node_ids=node_ids, lockstep=True)
+        try:
+            emulator = Emulator(bus, plant, node_ids=node_ids, lockstep=lockstep,
+                                cycle_period_s=args.cycle_period_us * 1e-6,
+                                busy_poll_s=busy_us * 1e-6 if busy_us >= 0 else -1.0, faults=plan)
+        except ValueError as exc:
+            raise UserError(str(exc)) from exc
         previous = {}
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda s, f: emulator.request_stop(signal.Signals(s).name))
         progress = None if args.quiet else (lambda r: print(
-            f"emulate: {r.syncs} SYNC, plant time {r.plant_time_s:.3f} s, {r.frames_received} frames in, "
-            f"{r.frames_sent} out", file=sys.stderr, flush=True))
+            f"emulate: {r.syncs} SYNC, plant time {r.plant_time_s:.3f} s"
+            + (f" / {r.wall_since_first_sync_s:.3f} s wall since the first SYNC" if not lockstep else "")
+            + f", {r.frames_received} frames in, {r.frames_sent} out", file=sys.stderr, flush=True))
         if not args.quiet:
-            print(f"emulate: drives {node_ids} on {args.interface}:{args.channel} (lock-step, "
-                  f"{args.plant} plant, {args.cycle_period_us} us per SYNC); Ctrl-C to stop",
+            pinned = f", CPU {args.cpu}" if args.cpu is not None else ""
+            print(f"emulate: drives {node_ids} on {args.interface}:{args.channel} ({mode}, "
+                  f"{args.plant} plant, {args.cycle_period_us} us per SYNC{pinned}); Ctrl-C to stop",
                   file=sys.stderr, flush=True)
+            for line in plan.describe():
+                print(f"emulate: will inject: {line}", file=sys.stderr, flush=True)
         try:
             report = emulator.run(duration_s=args.duration, progress=progress)
         finally:

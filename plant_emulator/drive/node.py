@@ -82,6 +82,8 @@ _CSTq = int(Mode.CYCLIC_SYNC_TORQUE)
 _I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
 # Kinds of RPDO entries in a compiled plan.
 _GENERIC, _CONTROLWORD, _TARGET_UNM = 0, 1, 2
+#: Marks the plan of an RPDO that maps exactly (controlword, 0x2071): sync_command applies it inline.
+_FAST_PLAN = ("controlword", "target torque")
 
 
 class DriveNode:
@@ -133,6 +135,7 @@ class DriveNode:
         self._target_stale = False  # 0x6071 lags behind 0x2071
         self._cw_fixed: tuple[int, State] | None = None  # (controlword, the state it keeps)
         self._sync_tpdos: list[pdo.PdoChannel] = []
+        self._sync_rpdos: list[pdo.PdoChannel] = []
         self._event_tpdos: list[pdo.PdoChannel] = []
         self._event_keys: frozenset = frozenset()
         self._event_cyclic = False  # an event TPDO maps a cyclic feedback object
@@ -258,6 +261,16 @@ class DriveNode:
         """A data frame on the identifier of ``channel``, one of this node's valid RPDOs
         (:meth:`receive_routes`): :meth:`on_frame` without looking the channel up."""
         self._now = now
+        size = channel.size
+        if (self.nmt_state is _OPERATIONAL and channel.transmission_type <= 240 and len(data) == size
+                and size):
+            # the cyclic case, as _on_rpdo does it
+            traffic = self.traffic
+            traffic.rpdo_received += 1
+            if channel.received is not None:
+                traffic.rpdo_overwritten += 1
+            channel.received = bytes(data)
+            return
         if self.nmt_state is _STOPPED:
             self.traffic.ignored_in_stopped += 1
             return
@@ -267,7 +280,7 @@ class DriveNode:
         if self.nmt_state is not _OPERATIONAL:
             self.traffic.pdo_not_operational += 1
             return
-        if len(data) != channel.codec.size or not channel.codec.size:
+        if len(data) != channel.size or not channel.size:
             self.traffic.rpdo_wrong_length += 1
             return
         traffic = self.traffic
@@ -282,7 +295,10 @@ class DriveNode:
             self._after_change()
 
     def _apply_rpdo(self, channel: pdo.PdoChannel, data: bytes) -> None:
-        for (kind, key, entry, low, high), value in zip(channel.plan, channel.codec.unpack(data)):
+        plan = channel.plan
+        if plan is _FAST_PLAN:
+            plan = channel.slow_plan
+        for (kind, key, entry, low, high), value in zip(plan, channel.codec.unpack(data)):
             if high is not None and value > high:
                 value = high  # a PDO cannot be refused: saturate to the EDS limits
             elif low is not None and value < low:
@@ -319,31 +335,44 @@ class DriveNode:
         self._now = now
         self.syncs += 1
         self._last_sync_s = now
+        received = self._rpdo_since_sync
+        v = self._values
         if self.nmt_state is _OPERATIONAL:
-            for c in self._rpdos:
-                if c.received is not None:
-                    data, c.received = c.received, None
+            for c in self._sync_rpdos:
+                data = c.received
+                if data is None:
+                    continue
+                c.received = None
+                received = True
+                if c.plan is _FAST_PLAN:
+                    # The default mapping (controlword, 0x2071), as _apply_rpdo does it.
+                    cw, torque = c.codec.unpack(data)
+                    fixed = self._cw_fixed
+                    if fixed is None or fixed[0] != cw or fixed[1] is not self.state:
+                        self._write_controlword(cw)
+                    low, high = c.torque_range
+                    v[TARGET_TORQUE_UNM] = high if torque > high else (low if torque < low else torque)
+                    self._target_stale = True
+                else:
                     self._apply_rpdo(c, data)
-                    self._rpdo_since_sync = True
         if self.state in AUTOMATIC:
             self._advance_automatic()
         if self.state is _ENABLED:
             self._sync_armed = True
-            if self._rpdo_since_sync:
+            if received:
                 self._syncs_without_rpdo = 0
             else:
                 self._syncs_without_rpdo += 1
                 self.traffic.rpdo_held += 1
-            limit = self._values[(PROTECTION, 1)]
-            if limit and self._syncs_without_rpdo >= limit:
-                self._fault(EmcyCode.RPDO_TIMEOUT,
-                            f"no valid RPDO for {self._syncs_without_rpdo} SYNC periods")
+                limit = v[(PROTECTION, 1)]
+                if limit and self._syncs_without_rpdo >= limit:
+                    self._fault(EmcyCode.RPDO_TIMEOUT,
+                                f"no valid RPDO for {self._syncs_without_rpdo} SYNC periods")
         self._rpdo_since_sync = False
         if self._dirty or self._event_cyclic or self._event_pending:
             self._after_change()
-        v = self._values
         if self.state is _ENABLED and v[MODE_DISPLAY] == _CSTq:
-            return int(v[TARGET_TORQUE_UNM]), True
+            return v[TARGET_TORQUE_UNM], True
         return 0, False
 
     @property
@@ -374,16 +403,26 @@ class DriveNode:
         if self._dirty or self._event_cyclic or self._event_pending:
             self._after_change()
         if self.nmt_state is _OPERATIONAL:
+            send = self._send_raw
             for c in self._sync_tpdos:
                 if c.transmission_type == 0:
                     data = self._pack(c)
                     if data != c.last_data:
                         self._transmit(c, data)
                     continue
-                c.sync_counter += 1
-                if c.sync_counter >= c.transmission_type:
+                n = c.sync_counter + 1
+                if n >= c.transmission_type:
                     c.sync_counter = 0
-                    self._transmit(c, self._pack(c))
+                    # _transmit(c, _pack(c)), inlined: this runs for every drive at every SYNC
+                    if c.derived:
+                        self._materialize()
+                    data = c.last_data = c.codec.pack(*c.getter(v))
+                    c.last_tx_s = self._now
+                    c.event_pending = False
+                    self.tpdos_sent += 1
+                    send(c.cob_id, data)
+                else:
+                    c.sync_counter = n
 
     # ================================================================== time
 
@@ -677,7 +716,15 @@ class DriveNode:
                 else:
                     kind = _GENERIC
                 plan.append((kind, key, e, e.low, e.high))
-            c.plan = tuple(plan)
+            kinds = [p[0] for p in plan]
+            c.slow_plan = tuple(plan)
+            if kinds == [_CONTROLWORD, _TARGET_UNM] and plan[0][3] is None and plan[0][4] is None:
+                c.plan = _FAST_PLAN
+                c.torque_range = (plan[1][3] if plan[1][3] is not None else -(2**31),
+                                  plan[1][4] if plan[1][4] is not None else 2**31 - 1)
+            else:
+                c.plan = tuple(plan)
+        self._sync_rpdos = [c for c in self._rpdos if c.valid and c.synchronous]
 
     def _refresh_limits(self) -> None:
         """Cached thresholds of the SYNC path, from the objects they come from."""

@@ -52,6 +52,7 @@ class PdoChannel:
     event_timer_s: float = 0.0
     entries: tuple[ObjectEntry, ...] = ()
     codec: struct.Struct = field(default_factory=lambda: struct.Struct("<"))
+    size: int = 0  # bytes of the mapped data (codec.size)
     #: (index, sub-index) of each mapped object, and a getter that takes them, as a tuple,
     #: from a dict of values (compiled on refresh, not per frame).
     keys: tuple[tuple[int, int], ...] = ()
@@ -59,6 +60,8 @@ class PdoChannel:
     #: What receiving each mapped object does (RPDO), compiled by the node that owns the
     #: channel whenever a PDO changes: ``(kind, key, entry, low, high)`` per entry.
     plan: tuple = ()
+    slow_plan: tuple = ()  # the entry-by-entry plan, also when ``plan`` is a fast-path marker
+    torque_range: tuple[int, int] = (0, 0)  # fast path: saturation of the torque entry
     #: The mapping holds objects whose value the node derives on demand (TPDO).
     derived: bool = False
     # run time
@@ -97,6 +100,7 @@ class PdoChannel:
             entries.append(od.entry(mapped >> 16, (mapped >> 8) & 0xFF))
         self.entries = tuple(entries)
         self.codec = struct.Struct("<" + "".join(FIXED_FORMATS[x.data_type][1:] for x in entries))
+        self.size = self.codec.size
         self.keys = tuple((x.index, x.subindex) for x in entries)
         self.getter = tuple_getter(self.keys)
         self.sync_counter = 0

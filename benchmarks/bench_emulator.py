@@ -1,0 +1,280 @@
+"""Benchmark of the emulator's per-SYNC path: processing time and lock-step cycles per second.
+
+    python benchmarks/bench_emulator.py            # human-readable
+    python benchmarks/bench_emulator.py --json     # one JSON document on stdout
+
+All in one run, next to the machine's stall floor measured in the same run:
+
+* stall floor: a busy loop reading ``time.perf_counter_ns()`` for ``--floor-seconds``; the
+  fraction of time lost in gaps longer than 10 us, the gaps longer than 100 us per second and
+  the longest gap (before and after the measurements).
+* in-process per-SYNC cost (no inter-process receive path): the frames of a cycle (4 RPDO1 +
+  SYNC) handed straight to the emulator's dispatcher, robot plant, TPDO2 out on a uvcan bus
+  whose peer drains it; percentiles of the whole cycle and of the emulator's own work
+  (the emulator's histograms: SYNC processing minus ``plant.sync``).
+* lock-step over uvcan between two processes: ``edcal emulate --lockstep --plant robot`` in a
+  child process (pinned to one CPU when there are two), the master in this one (the other
+  CPU). Two masters in turn, each for ``--cycles`` cycles:
+  ``minimal``: the fast path, ``send_many`` of 4 RPDO1 + SYNC, spin on ``recv_raw`` for the 4
+  TPDO2 (the least a master can do);
+  ``driver``: :class:`drivers.cia402.master.Cia402Master` ``write()`` + ``read()``.
+  Reported: cycles per second and the master's round trip percentiles; then the emulator's own
+  report (SYNC processing, plant and own-work percentiles, as seen by the emulator).
+
+Numbers are printed, never asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+CPUS = sorted(os.sched_getaffinity(0))
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def stall_floor(seconds: float) -> dict:
+    """Time a busy loop loses to the machine (preemption, hypervisor, interrupts)."""
+    clock = time.perf_counter_ns
+    start = prev = clock()
+    end = start + int(seconds * 1e9)
+    lost = over_100us = longest = 0
+    while True:
+        now = clock()
+        gap = now - prev
+        if gap > 10_000:
+            lost += gap
+            if gap > 100_000:
+                over_100us += 1
+            if gap > longest:
+                longest = gap
+        prev = now
+        if now >= end:
+            break
+    total = prev - start
+    return {"seconds": round(total / 1e9, 3), "lost_fraction_gaps_over_10us": lost / total,
+            "gaps_over_100us_per_s": over_100us / (total / 1e9), "longest_gap_us": longest / 1e3}
+
+
+def percentiles_us(samples_s) -> dict:
+    a = np.asarray(samples_s) * 1e6
+    if not len(a):
+        return {"n": 0}
+    p = np.percentile(a, [50, 90, 99, 99.9])
+    return {"n": int(len(a)), "p50": float(p[0]), "p90": float(p[1]), "p99": float(p[2]),
+            "p99_9": float(p[3]), "max": float(a.max())}
+
+
+# -- in process ---------------------------------------------------------------------------------
+
+
+def in_process(cycles: int) -> dict:
+    import can
+
+    from drivers.cia402 import sdo
+    from plant_emulator.emulator import Emulator
+    from plant_emulator.plant import build_plant
+
+    channel = "b" + uuid.uuid4().hex[:8]
+    plant = build_plant(None, "nominal", 1e-4)
+    with can.Bus(interface="uvcan", channel=channel) as emu_bus, can.Bus(interface="uvcan", channel=channel) as peer:
+        emu = Emulator(emu_bus, plant, cycle_period_s=1e-4)
+        emu.start()
+        dispatch = emu._dispatch  # the receive loop's entry point, minus the receive call
+        for nid in (1, 2, 3, 4):
+            dispatch(0x600 + nid, 0, sdo.initiate_download_expedited(0x6060, 0, b"\x0a"), 0.0)
+        dispatch(0x000, 0, b"\x01\x00", 0.0)
+        for cw in (6, 7, 15):
+            for nid in (1, 2, 3, 4):
+                dispatch(0x200 + nid, 0, struct.pack("<Hi", cw, 0), 0.0)
+            dispatch(0x080, 0, b"", 0.0)
+        assert all(n.torque_enabled for n in emu.nodes)
+        rpdos = [bytearray(struct.pack("<Hi", 0x0F, 100_000 * (i - 2))) for i in range(4)]
+        clock = time.monotonic
+        drain = peer.recv_raw
+        samples = np.empty(cycles)
+        for k in range(cycles):
+            t0 = clock()
+            for i in range(4):
+                dispatch(0x201 + i, 0, rpdos[i], t0)
+            dispatch(0x080, 0, b"", clock())
+            samples[k] = clock() - t0
+            while drain() is not None:
+                pass
+        report = emu.report()
+    return {"cycle": percentiles_us(samples), "emulator": {k: report.timing[k] for k in ("processing", "plant", "own")}}
+
+
+# -- two processes ------------------------------------------------------------------------------
+
+
+def _emulator_process(channel: str, report: Path, cpu: int | None) -> subprocess.Popen:
+    argv = [sys.executable, "-m", "edcal", "emulate", "--interface", "uvcan", "--channel", channel,
+            "--lockstep", "--plant", "robot", "--quiet", "--json", str(report)]
+    if cpu is not None:
+        argv += ["--cpu", str(cpu)]
+    return subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def two_processes(cycles: int) -> dict:
+    import can
+
+    from drivers.cia402.master import Cia402Master
+
+    channel = "b" + uuid.uuid4().hex[:8]
+    report_path = Path(tempfile.mkdtemp()) / "emulator.json"
+    two_cpus = len(CPUS) >= 2
+    out: dict = {"pinned": two_cpus}
+    with can.Bus(interface="uvcan", channel=channel) as bus:
+        # The child inherits this process's CPU set: start it before pinning this one.
+        proc = _emulator_process(channel, report_path, CPUS[1] if two_cpus else None)
+        if two_cpus:
+            os.sched_setaffinity(0, {CPUS[0]})
+        try:
+            master = Cia402Master(bus, feedback_timeout_s=2.0, heartbeat_timeout_factor=20.0, sdo_timeout_s=2.0)
+            master.discover(30.0)
+            master.configure()
+            master.start()
+            master.enable()
+            # minimal master: the frames of a cycle in one send_many, spin for the 4 TPDO2
+            msgs = [can.Message(arbitration_id=0x200 + n, data=struct.pack("<Hi", 0x0F, 0), is_extended_id=False)
+                    for n in (1, 2, 3, 4)]
+            msgs.append(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+            send_many, recv_raw = bus.send_many, bus.recv_raw
+            clock = time.perf_counter
+            samples = np.empty(cycles)
+            lost = 0
+            t_start = clock()
+            for k in range(cycles):
+                t0 = clock()
+                send_many(msgs)
+                got = 0
+                give_up = t0 + 1.0
+                while got < 4:
+                    frame = recv_raw()
+                    if frame is None:
+                        if clock() > give_up:
+                            lost += 1
+                            break
+                        continue
+                    if 0x281 <= frame[0] <= 0x284:
+                        got += 1
+                samples[k] = clock() - t0
+            wall = clock() - t_start
+            out["minimal"] = {"cycles": cycles, "cycles_per_s": cycles / wall, "lost_cycles": lost,
+                              "round_trip_us": percentiles_us(samples)}
+            # the driver's cyclic path
+            master.sync_count = 0
+            samples = np.empty(cycles)
+            tau = np.zeros(4, np.int64)
+            t_start = clock()
+            for k in range(cycles):
+                t0 = clock()
+                master.write(tau)
+                master.read()
+                samples[k] = clock() - t0
+            wall = clock() - t_start
+            out["driver"] = {"cycles": cycles, "cycles_per_s": cycles / wall, "round_trip_us": percentiles_us(samples)}
+            master.disable()
+            master.stop()
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                _, err = proc.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                _, err = proc.communicate()
+            if two_cpus:
+                os.sched_setaffinity(0, set(CPUS))
+    if report_path.exists():
+        rep = json.loads(report_path.read_text())
+        out["emulator"] = {k: rep["timing"][k] for k in ("sync_interval", "processing", "plant", "own")}
+        out["emulator"]["syncs"] = rep["syncs"]
+    else:
+        out["emulator_error"] = err
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--cycles", type=int, default=20000, help="cycles per measurement")
+    parser.add_argument("--floor-seconds", type=float, default=1.0, help="length of each stall-floor loop")
+    parser.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    args = parser.parse_args(argv)
+    if args.cycles < 100 or args.floor_seconds <= 0:
+        parser.error("--cycles must be >= 100 and --floor-seconds > 0")
+    os.environ.setdefault("UVCAN_DIR", tempfile.mkdtemp(prefix="bench-emulator-"))
+    result = {"machine": {"cpus": CPUS, "python": sys.version.split()[0]}}
+    log("stall floor ...")
+    result["stall_floor"] = stall_floor(args.floor_seconds)
+    log("in-process per-SYNC cost ...")
+    result["in_process"] = in_process(args.cycles)
+    log("lock-step over uvcan, two processes ...")
+    result["two_processes"] = two_processes(args.cycles)
+    log("stall floor again ...")
+    result["stall_floor_after"] = stall_floor(args.floor_seconds)
+    if args.json:
+        json.dump(result, sys.stdout, indent=2)
+        print()
+        return 0
+    _print(result)
+    return 0
+
+
+def _fmt(p: dict) -> str:
+    if not p.get("n"):
+        return "no samples"
+    return (f"p50 {p['p50']:.1f}, p90 {p['p90']:.1f}, p99 {p['p99']:.1f}, p99.9 {p['p99_9']:.1f}, "
+            f"max {p['max']:.1f} us (n {p['n']})")
+
+
+def _print(r: dict) -> None:
+    for key, label in (("stall_floor", "stall floor before"), ("stall_floor_after", "stall floor after ")):
+        f = r[key]
+        print(f"{label}: {100 * f['lost_fraction_gaps_over_10us']:.2f} % lost in gaps > 10 us, "
+              f"{f['gaps_over_100us_per_s']:.0f} gaps > 100 us per s, longest {f['longest_gap_us']:.0f} us "
+              f"({f['seconds']} s busy loop)")
+    ip = r["in_process"]
+    print("in process (4 RPDO1 + SYNC dispatched, robot plant, 4 TPDO2 sent with send_many):")
+    print(f"  whole cycle:            {_fmt(ip['cycle'])}")
+    print(f"  SYNC processing:        {_fmt(ip['emulator']['processing'])}")
+    print(f"    plant.sync:           {_fmt(ip['emulator']['plant'])}")
+    print(f"    emulator's own work:  {_fmt(ip['emulator']['own'])}")
+    tp = r["two_processes"]
+    print(f"lock-step over uvcan, emulator and master in two processes "
+          f"({'pinned to separate CPUs' if tp['pinned'] else 'one CPU, not pinned'}):")
+    for name in ("minimal", "driver"):
+        if name in tp:
+            m = tp[name]
+            lost = f", {m['lost_cycles']} lost" if m.get("lost_cycles") else ""
+            print(f"  {name:8s} master: {m['cycles_per_s']:.0f} cycles/s{lost}; round trip {_fmt(m['round_trip_us'])}")
+    if "emulator" in tp:
+        e = tp["emulator"]
+        print(f"  as seen by the emulator ({e['syncs']} SYNC, both masters):")
+        print(f"    SYNC processing:      {_fmt(e['processing'])}")
+        print(f"      plant.sync:         {_fmt(e['plant'])}")
+        print(f"      own work:           {_fmt(e['own'])}")
+    else:
+        print(f"  emulator report missing: {tp.get('emulator_error', '')[-500:]}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
