@@ -12,6 +12,11 @@ All in one run, next to the machine's stall floor measured in the same run:
   SYNC) handed straight to the emulator's dispatcher, robot plant, TPDO2 out on a uvcan bus
   whose peer drains it; percentiles of the whole cycle and of the emulator's own work
   (the emulator's histograms: SYNC processing minus ``plant.sync``).
+* real time over uvcan between two processes: ``edcal emulate`` (real time, robot plant,
+  spinning) and a master paced at ``--rate`` (SYNC at each period start, the 4 TPDO2 awaited
+  until 80 % of the period, 4 RPDO1): feedback latency and late feedback on the master's side;
+  SYNC interval, processing, plant time against wall time and held / overwritten commands
+  on the emulator's.
 * lock-step over uvcan between two processes: ``edcal emulate --lockstep --plant robot`` in a
   child process (pinned to one CPU when there are two), the master in this one (the other
   CPU). Two masters in turn, each for ``--cycles`` cycles:
@@ -97,16 +102,16 @@ def in_process(cycles: int) -> dict:
         emu = Emulator(emu_bus, plant, cycle_period_s=1e-4)
         emu.start()
         dispatch = emu._dispatch  # the receive loop's entry point, minus the receive call
+        clock = time.monotonic
         for nid in (1, 2, 3, 4):
-            dispatch(0x600 + nid, 0, sdo.initiate_download_expedited(0x6060, 0, b"\x0a"), 0.0)
-        dispatch(0x000, 0, b"\x01\x00", 0.0)
+            dispatch(0x600 + nid, 0, sdo.initiate_download_expedited(0x6060, 0, b"\x0a"), clock())
+        dispatch(0x000, 0, b"\x01\x00", clock())
         for cw in (6, 7, 15):
             for nid in (1, 2, 3, 4):
-                dispatch(0x200 + nid, 0, struct.pack("<Hi", cw, 0), 0.0)
-            dispatch(0x080, 0, b"", 0.0)
+                dispatch(0x200 + nid, 0, struct.pack("<Hi", cw, 0), clock())
+            dispatch(0x080, 0, b"", clock())
         assert all(n.torque_enabled for n in emu.nodes)
         rpdos = [bytearray(struct.pack("<Hi", 0x0F, 100_000 * (i - 2))) for i in range(4)]
-        clock = time.monotonic
         drain = peer.recv_raw
         samples = np.empty(cycles)
         for k in range(cycles):
@@ -124,9 +129,9 @@ def in_process(cycles: int) -> dict:
 # -- two processes ------------------------------------------------------------------------------
 
 
-def _emulator_process(channel: str, report: Path, cpu: int | None) -> subprocess.Popen:
+def _emulator_process(channel: str, report: Path, cpu: int | None, lockstep: bool = True) -> subprocess.Popen:
     argv = [sys.executable, "-m", "edcal", "emulate", "--interface", "uvcan", "--channel", channel,
-            "--lockstep", "--plant", "robot", "--quiet", "--json", str(report)]
+            "--plant", "robot", "--quiet", "--json", str(report)] + (["--lockstep"] if lockstep else [])
     if cpu is not None:
         argv += ["--cpu", str(cpu)]
     return subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -212,10 +217,94 @@ def two_processes(cycles: int) -> dict:
     return out
 
 
+def real_time(cycles: int, rate_hz: float) -> dict:
+    """The emulator in real time (robot plant, spinning) and a master paced at ``rate_hz``:
+    SYNC at each period start, wait for the 4 TPDO2 until 80 % of the period, 4 RPDO1."""
+    import can
+
+    from drivers.cia402.master import Cia402Master
+    from drivers.cia402.setup import DriveSetup
+
+    channel = "b" + uuid.uuid4().hex[:8]
+    report_path = Path(tempfile.mkdtemp()) / "emulator.json"
+    two_cpus = len(CPUS) >= 2
+    period = 1.0 / rate_hz
+    out: dict = {"pinned": two_cpus, "rate_hz": rate_hz}
+    # Watchdogs far beyond this machine's stalls, so a stall does not end the run.
+    setup = DriveSetup(cycle_period_us=round(period * 1e6), rpdo_watchdog_syncs=10000, sync_watchdog_periods=10000)
+    with can.Bus(interface="uvcan", channel=channel) as bus:
+        proc = _emulator_process(channel, report_path, CPUS[1] if two_cpus else None, lockstep=False)
+        if two_cpus:
+            os.sched_setaffinity(0, {CPUS[0]})
+        try:
+            master = Cia402Master(bus, setup=setup, feedback_timeout_s=0.5, heartbeat_timeout_factor=20.0,
+                                  sdo_timeout_s=2.0)
+            master.discover(30.0)
+            master.configure()
+            master.start()
+            master.enable()
+            sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+            rpdos = [can.Message(arbitration_id=0x200 + n, data=struct.pack("<Hi", 0x0F, 0), is_extended_id=False)
+                     for n in (1, 2, 3, 4)]
+            send, send_many, recv_raw = bus.send, bus.send_many, bus.recv_raw
+            clock = time.perf_counter
+            latency = []
+            late = stale = 0
+            t_next = clock()
+            for k in range(cycles):
+                while clock() < t_next:
+                    frame = recv_raw()  # feedback of an earlier SYNC, after its deadline
+                    if frame is not None and 0x281 <= frame[0] <= 0x284:
+                        stale += 1
+                t0 = clock()
+                send(sync)
+                got = 0
+                deadline = t0 + 0.8 * period
+                while got < 4:
+                    frame = recv_raw()
+                    if frame is None:
+                        if clock() > deadline:
+                            break
+                        continue
+                    if 0x281 <= frame[0] <= 0x284:
+                        got += 1
+                if got == 4:
+                    latency.append(clock() - t0)
+                else:
+                    late += 1
+                send_many(rpdos)
+                t_next += period
+                if clock() > t_next + 10 * period:
+                    t_next = clock()  # after a long stall: start again rather than burst
+            out["master"] = {"cycles": cycles, "feedback_late": late, "stale_frames": stale,
+                             "feedback_latency_us": percentiles_us(latency)}
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                _, err = proc.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                _, err = proc.communicate()
+            if two_cpus:
+                os.sched_setaffinity(0, set(CPUS))
+    if report_path.exists():
+        rep = json.loads(report_path.read_text())
+        out["emulator"] = {k: rep["timing"][k] for k in ("sync_interval", "processing", "plant", "own")}
+        for k in ("syncs", "plant_time_s", "wall_since_first_sync_s", "plant_advances", "rpdo_held", "rpdo_overwritten",
+                  "bus_dropped_received"):
+            out["emulator"][k] = rep[k]
+        out["emulator"]["faults"] = sum(len(n["faults"]) for n in rep["nodes"])
+    else:
+        out["emulator_error"] = err
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--cycles", type=int, default=20000, help="cycles per measurement")
+    parser.add_argument("--rate", type=float, default=10000.0, help="real-time section: SYNC rate [Hz]")
     parser.add_argument("--floor-seconds", type=float, default=1.0, help="length of each stall-floor loop")
     parser.add_argument("--json", action="store_true", help="one JSON document on stdout")
     args = parser.parse_args(argv)
@@ -229,6 +318,8 @@ def main(argv=None) -> int:
     result["in_process"] = in_process(args.cycles)
     log("lock-step over uvcan, two processes ...")
     result["two_processes"] = two_processes(args.cycles)
+    log(f"real time at {args.rate:.0f} Hz, two processes ...")
+    result["real_time"] = real_time(args.cycles, args.rate)
     log("stall floor again ...")
     result["stall_floor_after"] = stall_floor(args.floor_seconds)
     if args.json:
@@ -274,6 +365,25 @@ def _print(r: dict) -> None:
         print(f"      own work:           {_fmt(e['own'])}")
     else:
         print(f"  emulator report missing: {tp.get('emulator_error', '')[-500:]}")
+    rt = r["real_time"]
+    print(f"real time at {rt['rate_hz']:.0f} Hz, robot plant, master paced by a spin wait "
+          f"({'pinned to separate CPUs' if rt['pinned'] else 'one CPU, not pinned'}):")
+    mm = rt["master"]
+    print(f"  master: {mm['cycles']} SYNC, {mm['feedback_late']} with feedback later than 80 % of the period "
+          f"({mm['stale_frames']} TPDO2 came after it); "
+          f"SYNC -> 4th TPDO2 {_fmt(mm['feedback_latency_us'])}")
+    if "emulator" in rt:
+        e = rt["emulator"]
+        print(f"  emulator: {e['syncs']} SYNC; plant time {e['plant_time_s']:.4f} s over "
+              f"{e['wall_since_first_sync_s']:.4f} s of wall time, {e['plant_advances']} integrations between "
+              f"SYNCs; {e['rpdo_held']} held commands, {e['rpdo_overwritten']} overwritten, {e['faults']} faults, "
+              f"{e['bus_dropped_received']} frames lost in its receive queue")
+        print(f"    SYNC interval:        {_fmt(e['sync_interval'])}")
+        print(f"    SYNC processing:      {_fmt(e['processing'])}")
+        print(f"      plant.sync:         {_fmt(e['plant'])}")
+        print(f"      own work:           {_fmt(e['own'])}")
+    else:
+        print(f"  emulator report missing: {rt.get('emulator_error', '')[-500:]}")
 
 
 if __name__ == "__main__":

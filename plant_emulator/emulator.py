@@ -146,6 +146,10 @@ class EmulatorReport:
     frames_dropped_sent: int = 0
     frames_corrupted: int = 0
     syncs_delayed: int = 0
+    #: uvcan only: frames meant for the emulator that it never got (its queue overflowed while
+    #: it stalled), and copies its peers refused (None on other interfaces).
+    bus_dropped_received: int | None = None
+    bus_dropped_sent: int | None = None
     #: Percentile summaries [us]: sync_interval (between SYNC arrivals), processing (SYNC
     #: received -> its frames handed to the bus), plant (plant.sync), own (processing - plant).
     timing: dict = field(default_factory=dict)
@@ -173,6 +177,9 @@ class EmulatorReport:
                 f"real time: plant time {self.plant_time_s:.4f} s over {self.wall_since_first_sync_s:.4f} s "
                 f"of wall time since the first SYNC (behind by {lag * 1e3:.3f} ms), "
                 f"{self.plant_advances} integrations between SYNCs")
+        if self.bus_dropped_received:
+            lines.append(f"bus: {self.bus_dropped_received} frames for the emulator lost in its receive queue "
+                         f"(it stalled), {self.bus_dropped_sent} copies refused by full peer queues")
         lines.append(f"commands: {self.rpdo_held} SYNC with no new RPDO for an enabled drive (previous "
                      f"command held), {self.rpdo_overwritten} RPDO replaced before their SYNC")
         for name, label in (("sync_interval", "SYNC interval"), ("processing", "SYNC processing"),
@@ -527,7 +534,7 @@ class Emulator:
             if self._plant_started:
                 elapsed = now - self._plant_last
             else:
-                elapsed = self.cycle_period_s  # the first SYNC only applies and samples
+                elapsed = 0.0  # plant time starts here: the first SYNC only applies and samples
                 self._plant_started = True
                 self._first_sync = now
             self._plant_last = now
@@ -740,6 +747,9 @@ class Emulator:
         r.timing = {"sync_interval": self.sync_interval.summary(), "processing": self.processing.summary(),
                     "plant": self.plant_time.summary(), "own": self.own_time.summary()}
         r.injections = self.faults.report() if self.faults is not None else []
+        if self._uvcan:
+            stats = self.bus.stats
+            r.bus_dropped_received, r.bus_dropped_sent = stats.rx_dropped, stats.tx_dropped
         return r
 
 

@@ -31,6 +31,9 @@ from dualv.errors import UserError
 #: Exit status of an injected power loss (``die``), unless ``status=`` says otherwise.
 POWER_LOSS_EXIT_STATUS = 3
 DEFAULT_FAULT_CODE = int(EmcyCode.GENERIC)
+#: Times compare with this slack: plant time is a sum of periods, and "at=0.003" means the
+#: SYNC at 3 ms even when 30 x 100 us adds up to 2.9999999999999996 ms.
+TIME_SLACK_S = 1e-9
 
 GRAMMAR = """\
 fault injection (--inject KIND:key=value,..., repeatable; times: plant time [s] in lock-step,
@@ -109,6 +112,7 @@ class Injection:
         return self.every is None and (self.at_s is not None or self.at_sync is not None)
 
     def in_window(self, k: int, t: float) -> bool:
+        t += TIME_SLACK_S
         return ((self.from_s is None or t >= self.from_s) and (self.until_s is None or t < self.until_s)
                 and (self.from_sync is None or k >= self.from_sync)
                 and (self.until_sync is None or k < self.until_sync))
@@ -119,7 +123,7 @@ class Injection:
             return k % self.every == 0 and self.in_window(k, t)
         if self.done:
             return False
-        if (self.at_s is not None and t >= self.at_s) or (self.at_sync is not None and k >= self.at_sync):
+        if (self.at_s is not None and t + TIME_SLACK_S >= self.at_s) or (self.at_sync is not None and k >= self.at_sync):
             self.done = True
             return True
         return False
@@ -248,7 +252,7 @@ class FaultPlan:
             kind = inj.kind
             if kind == "freeze":
                 if inj.active:
-                    if inj.until_s is not None and t >= inj.until_s:
+                    if inj.until_s is not None and t + TIME_SLACK_S >= inj.until_s:
                         inj.active = False
                         acts = acts or SyncActions()
                         acts.thaw.append(inj)
@@ -281,7 +285,7 @@ class FaultPlan:
         """Time-triggered drive faults and power losses due at ``t`` (real time, no SYNC)."""
         due = []
         for inj in self._timed:
-            if not inj.done and t >= inj.at_s:
+            if not inj.done and t + TIME_SLACK_S >= inj.at_s:
                 inj.done = True
                 inj.note(t)
                 due.append(inj)
