@@ -747,6 +747,10 @@ class Emulator:
         r.timing = {"sync_interval": self.sync_interval.summary(), "processing": self.processing.summary(),
                     "plant": self.plant_time.summary(), "own": self.own_time.summary()}
         r.injections = self.faults.report() if self.faults is not None else []
+        warning = ("the mechanism left its reachable workspace: the plant stopped integrating and "
+                   "the encoders hold their last values")
+        if getattr(self.plant, "failed", False) and warning not in r.warnings:
+            r.warnings.append(warning)
         if self._uvcan:
             stats = self.bus.stats
             r.bus_dropped_received, r.bus_dropped_sent = stats.rx_dropped, stats.tx_dropped
