@@ -41,6 +41,7 @@ receive path, the SYNC and the send path only when a plan asks for it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -199,7 +200,7 @@ class EmulatorReport:
                 f"not operational), NMT/SYNC wrong length {t.nmt_wrong_length}/{t.sync_wrong_length}, "
                 f"RTR {t.rtr}, ignored in STOPPED {t.ignored_in_stopped}")
             for f in n.faults:
-                lines.append(f"  fault at {f.time_s:.3f} s: EMCY 0x{f.emcy_code:04X} {f.text}")
+                lines.append(f"  fault {f.time_s:.3f} s after start: EMCY 0x{f.emcy_code:04X} {f.text}")
         if self.injections:
             lines.append(f"fault injection: {self.frames_dropped_received} frames dropped received, "
                          f"{self.frames_dropped_sent} dropped sent, {self.frames_corrupted} corrupted, "
@@ -742,6 +743,8 @@ class Emulator:
             r.wall_since_first_sync_s = 0.0
         r.stop_reason = self._stop_reason or r.stop_reason
         r.nodes = [n.report() for n in self.nodes]
+        for n in r.nodes:  # fault times: seconds since the emulator started, not clock readings
+            n.faults = [dataclasses.replace(f, time_s=f.time_s - self._t0) for f in n.faults]
         r.rpdo_held = sum(n.traffic.rpdo_held for n in r.nodes)
         r.rpdo_overwritten = sum(n.traffic.rpdo_overwritten for n in r.nodes)
         r.timing = {"sync_interval": self.sync_interval.summary(), "processing": self.processing.summary(),
