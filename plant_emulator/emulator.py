@@ -662,7 +662,7 @@ class Emulator:
         if acts is not None:
             for inj in acts.corrupt:
                 nodes = self.nodes if inj.node is None else [self.nodes[self._index_of[inj.node]]]
-                ids = frozenset(c.cob_id for node in nodes for c in node._sync_tpdos)
+                ids = frozenset(cob_id for node in nodes for cob_id in node.sync_tpdo_ids())
                 corrupt.append((inj, ids))
         t = self._fault_time(now)
         before = sum(i.frames for i, _ in corrupt)

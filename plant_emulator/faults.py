@@ -38,12 +38,14 @@ TIME_SLACK_S = 1e-9
 GRAMMAR = """\
 fault injection (--inject KIND:key=value,..., repeatable; times: plant time [s] in lock-step,
 wall time since start [s] in real time; sync=N is the N-th SYNC in both):
-  drop:p=FRACTION[,dir=rx|tx|both][,ids=IDS][,from=T][,until=T]
+  drop:p=FRACTION[,dir=rx|tx|both][,ids=IDS][,WINDOW]
       drop that fraction of frames received (rx), sent (tx) or both (default both); IDS is
       0x281, 0x281-0x284, or a name (sync, nmt, rpdo1, tpdo1, tpdo2, emcy, heartbeat, sdo),
       several joined by '+'; seeded by --seed, per identifier
-  delay:us=D[,every=N][,from=T][,until=T]
+  delay:us=D[,every=N][,WINDOW]
       hold the frames a SYNC produces (EMCY, TPDO1, TPDO2) for D us of wall time before sending
+  WINDOW: from=T,until=T [s] and/or from_sync=N,until_sync=N (from the N-th SYNC on; for
+      received frames, those after it)
   corrupt:(at=T|sync=N|every=N)[,mode=length|garbage][,node=N]
       the synchronous TPDOs of that SYNC (of drive N, default all): length = one byte short
       (one byte long for frames under 8 bytes), garbage = random bytes of the right length

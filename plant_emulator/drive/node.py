@@ -321,6 +321,10 @@ class DriveNode:
 
     # ================================================================== SYNC
 
+    def sync_tpdo_ids(self) -> list[int]:
+        """COB-IDs of the TPDOs this node sends on SYNC (valid, transmission type 0..240)."""
+        return [c.cob_id for c in self._sync_tpdos]
+
     @property
     def sync_cob_id(self) -> int:
         return int(self._values[COB_ID_SYNC]) & cob.COB_ID_MASK_11
