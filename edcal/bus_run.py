@@ -44,6 +44,8 @@ def run_over_bus(
     options: LifecycleOptions | None = None,
     telemetry=None,
     stop_holder: list | None = None,
+    sync_watchdog_ms: float | None = None,
+    discover_timeout_s: float = 10.0,
 ) -> dict:
     """Run one scenario over the bus. ``telemetry`` (optional) has ``records`` (the ring the
     loop writes into) and ``commit(cycle, row)``; ``stop_holder`` receives the lifecycle so a
@@ -56,7 +58,8 @@ def run_over_bus(
     kwargs = _default_bus_kwargs(interface, opts.realtime)
     kwargs.update(bus_kwargs or {})
     bus = open_bus(interface, channel, **kwargs)
-    hw = CanHardware(bus, JointScaling.from_description(run.desc), run.config.rate_hz, lockstep=lockstep)
+    periods = 10 if sync_watchdog_ms is None else max(1, int(round(sync_watchdog_ms * 1e-3 * run.config.rate_hz)))
+    hw = CanHardware(bus, JointScaling.from_description(run.desc), run.config.rate_hz, lockstep=lockstep, sync_watchdog_periods=periods, discover_timeout_s=discover_timeout_s)
     n_total = run.trajectory.n_samples
     every = max(1, int(run.config.rate_hz // 2)) if opts.realtime else 500
     commit = telemetry.commit if telemetry is not None else None
@@ -86,8 +89,10 @@ def run_over_bus(
         "channel": channel,
         "phases": report.phases,
         "approach_s": report.approach_s,
+        "idle_feedback_missing": report.idle_feedback_missing,
         "errors": report.errors,
         "drives_disabled": report.deactivated,
+        "sync_watchdog_periods": periods,
         "total_wall_s": wall,
         "pid": os.getpid(),
     }

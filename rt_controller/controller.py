@@ -37,6 +37,27 @@ class Controller:
         self._work = tracking.new_work()
         self.bad_steps = 0
 
+    def warm_up(self) -> None:
+        """Run the step kernels once on scratch data, so that numba's compilation or cache
+        load (milliseconds) happens now and not in the first cycles of a real-time run."""
+        from rt_controller.telemetry.record import empty_records
+
+        saved = (self.theta_hat.copy(), self.metrics.copy(), self.torque.copy(), self.bad_steps)
+        scratch = empty_records(1)
+        records, self.records = self.records, scratch
+        try:
+            row = self.desired[0]
+            self.update(0, row[0:4].copy(), np.zeros(4), 0)
+            self.post(0, np.zeros_like(self.metrics))
+        finally:
+            self.records = records
+            self.theta_hat[:], self.metrics[:], self.torque[:], self.bad_steps = saved
+
+    def hold_adaptation(self, hold: bool) -> None:
+        """Stop (or resume) integrating theta_hat: on cycles whose feedback is predicted, not
+        measured, the adaptation would learn from a guess."""
+        self.params[laws.CP_ADAPT] = 0.0 if hold else 1.0
+
     def reset(self) -> None:
         self.theta_hat[:] = self.config.theta_initial
         self.torque[:] = 0.0

@@ -51,7 +51,8 @@ CP_PROJECTION = 16
 CP_TORQUE_LIMIT = 17
 CP_KP_FLOOR = 18  # kp0 delta_p^(alpha_p - 1): the gain for |e_i| <= delta_p (eq. 13a)
 CP_KV_FLOOR = 19
-CP_SIZE = 20
+CP_ADAPT = 20  # 1.0: integrate theta_hat this cycle; 0.0: hold it (feedback predicted, not measured)
+CP_SIZE = 21
 
 #: Status codes of :func:`control_step`.
 STEP_OK = 0
@@ -78,6 +79,7 @@ def law_parameters(config) -> np.ndarray:
     cp[CP_DT] = 1.0 / config.rate_hz
     cp[CP_PROJECTION] = 1.0 if config.projection else 0.0
     cp[CP_TORQUE_LIMIT] = config.torque_limit
+    cp[CP_ADAPT] = 1.0
     if config.kind == "edcal":
         cp[CP_KP_FLOOR] = config.kp0 * config.delta_p ** (config.alpha_p - 1.0)
         cp[CP_KV_FLOOR] = config.kv0 * config.delta_v ** (config.alpha_v - 1.0)
@@ -178,7 +180,7 @@ def control_step(cp, desired, k, q, q_dot, theta_hat, torque_out, records, ri):
     for i in range(4):
         rec.torque[i] = torque_out[i]
 
-    if law != LAW_PD:
+    if law != LAW_PD and cp[CP_ADAPT] != 0.0:
         # theta_hat_dot = K Yu^T r (eq. 52)
         g0 = 0.0
         g1 = 0.0

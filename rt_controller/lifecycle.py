@@ -33,7 +33,7 @@ from dualv.trajectory import build_trajectory, point_to_point
 from drivers.cia402.errors import DriveError
 from rt_controller.config import ControllerConfig
 from rt_controller.controller import Controller
-from rt_controller.realtime import Phase, RealtimeLoop
+from rt_controller.realtime import Phase, RealtimeLoop, warm_up_loop_kernels
 
 
 @dataclass
@@ -47,6 +47,9 @@ class LifecycleOptions:
     approach_speed_m_s: float = 0.05  # pace of the approach move (and at least approach_min_s)
     approach_min_s: float = 0.5
     handle_signals: bool = True
+    # Real time: cycles run with the drives still disabled (zero torque) before enabling, so
+    # both processes' cyclic paths are warm (first calls, caches) when torque matters.
+    idle_warmup_s: float = 0.3
 
 
 @dataclass
@@ -59,6 +62,22 @@ class LifecycleReport:
     errors: list = field(default_factory=list)
     deactivated: bool = False
     track_wall_s: float = 0.0
+    idle_feedback_missing: int = 0
+
+
+class ZeroCommand:
+    """A controller that commands nothing (drives disabled): the idle warm-up's law."""
+
+    def __init__(self, like: Controller):
+        self.torque = np.zeros(4)
+        self.metrics = np.zeros_like(like.metrics)
+        self.records = like.records
+
+    def update(self, k, q, q_dot, ri=0) -> int:
+        return 0
+
+    def post(self, ri=0, metrics=None) -> int:
+        return 0
 
 
 def ramp_scale(k: int, n: int) -> float:
@@ -81,7 +100,6 @@ class RunLifecycle:
         self.loop = RealtimeLoop(
             hw,
             cfg.rate_hz,
-            controller.records,
             policy=options.overrun_policy,
             max_missing_feedback=options.max_missing_feedback,
             on_cycle=on_cycle,
@@ -126,6 +144,22 @@ class RunLifecycle:
         self.report.approach_s = duration
         return Controller(pd, desc, traj, records=ctrl.records)
 
+    def _idle_warmup(self, cyclic_timeout: float) -> None:
+        """Run the cycle at the real rate with the drives disabled and a zero command."""
+        hw = self.hw
+        ctrl = self.controller
+        n = int(round(self.options.idle_warmup_s * ctrl.config.rate_hz))
+        if hasattr(hw, "enter_cyclic"):
+            hw.enter_cyclic(cyclic_timeout)
+        idle = RealtimeLoop(hw, ctrl.config.rate_hz, max_missing_feedback=n + 1, warn=lambda _m: None)
+        result = idle.run([Phase("idle", ZeroCommand(ctrl), n)])
+        self.report.phases["idle"] = result.phase_cycles.get("idle", 0)
+        self.report.idle_feedback_missing = idle.stats.feedback_missing
+        if hasattr(hw, "enter_cyclic"):
+            hw.enter_cyclic(getattr(hw, "slow_feedback_timeout_s", 0.5))
+        if result.error is not None:
+            raise result.error
+
     # -- the run ---------------------------------------------------------------------------
     def run(self) -> LifecycleReport:
         o = self.options
@@ -145,12 +179,22 @@ class RunLifecycle:
                 return rep
             q, _ = hw.read()  # one SYNC with the drives disabled: where does the robot stand?
             approach = self._plan_approach(q.copy())
+            # load every kernel of the cycle now: a first call costs milliseconds
+            ctrl.warm_up()
+            if approach is not None:
+                approach.warm_up()
+            warm_up_loop_kernels()
+            if hasattr(hw, "warm_up"):
+                hw.warm_up()
+            cyclic_timeout = max(0.7 / ctrl.config.rate_hz, 70e-6)
+            if o.realtime and o.idle_warmup_s > 0:
+                self._idle_warmup(cyclic_timeout)
             t = time.perf_counter()
             hw.activate()
             activated = True
             rep.phase_wall_s["activate"] = time.perf_counter() - t
             if o.realtime and hasattr(hw, "enter_cyclic"):
-                hw.enter_cyclic(max(0.7 / ctrl.config.rate_hz, 70e-6))
+                hw.enter_cyclic(cyclic_timeout)
             phases = []
             if approach is not None:
                 phases.append(Phase("approach", approach, approach.trajectory.n_samples, metrics=np.zeros_like(ctrl.metrics)))

@@ -13,9 +13,11 @@ still ahead and the skipped cycles are counted as missed (the trajectory index f
 so the robot stays on schedule); with ``catch_up`` it runs the late cycles back to back. A
 warning is printed at most once a second.
 
-Missing feedback (a lost TPDO, a late drive): the cycle goes on with the last values received
-for the joints that did not answer, and is counted; after ``max_missing_feedback`` cycles in a
-row the loop stops (a controlled stop by the caller).
+Missing feedback (a lost TPDO, a late drive): the cycle goes on with the joints predicted from
+the last complete sample (q + q_dot * elapsed, q_dot held) and the adaptation held, and is
+counted; after ``max_missing_feedback`` cycles in a row the loop stops (a controlled stop by
+the caller). Using the stale positions instead would make the error grow with the desired
+trajectory and the command with it, a kick when the feedback returns.
 """
 
 from __future__ import annotations
@@ -48,9 +50,26 @@ def stamp_timing(records, ri, cycle, time_s, period_us, compute_us, latency_us):
 
 
 @njit(cache=True)
+def predict_joints(q_last, q_dot_last, elapsed_s, q_out, q_dot_out):
+    """Dead reckoning of the joints over a gap in the feedback."""
+    for i in range(q_last.shape[0]):
+        q_out[i] = q_last[i] + q_dot_last[i] * elapsed_s
+        q_dot_out[i] = q_dot_last[i]
+
+
+@njit(cache=True)
 def scale_torque(torque, scale):
     for i in range(torque.shape[0]):
         torque[i] *= scale
+
+
+def warm_up_loop_kernels() -> None:
+    """The loop's own kernels, once, before the first deadline."""
+    from rt_controller.telemetry.record import empty_records
+
+    stamp_timing(empty_records(1), 0, 0, 0.0, 0.0, 0.0, 0.0)
+    scale_torque(np.zeros(4), 1.0)
+    predict_joints(np.zeros(4), np.zeros(4), 0.0, np.zeros(4), np.zeros(4))
 
 
 class CycleStats:
@@ -131,13 +150,13 @@ class LoopResult:
 
 
 class RealtimeLoop:
-    """Runs phases on a hardware interface at ``rate_hz``."""
+    """Runs phases on a hardware interface at ``rate_hz``. Each cycle's telemetry row is
+    ``controller.records[cycle % len(records)]``; ``on_cycle(cycle, row)`` is told which."""
 
     def __init__(
         self,
         hw,
         rate_hz: float,
-        records: np.ndarray,
         policy: str = "skip",
         max_missing_feedback: int = 10,
         stats_capacity: int = 6_000_000,
@@ -152,7 +171,6 @@ class RealtimeLoop:
         self.hw = hw
         self.rate_hz = float(rate_hz)
         self.period_ns = int(round(1e9 / rate_hz))
-        self.records = records
         self.policy = policy
         self.max_missing = max_missing_feedback
         self.stats = CycleStats(stats_capacity)
@@ -183,8 +201,6 @@ class RealtimeLoop:
         SYNC watchdog (10 periods)."""
         result = LoopResult()
         hw = self.hw
-        records = self.records
-        n_rec = records.shape[0]
         period = self.period_ns
         clock = self.clock_ns
         stats = self.stats
@@ -197,10 +213,20 @@ class RealtimeLoop:
         due = self.due
         consecutive_missing = 0
         name, done = "", 0
+        q_last = np.zeros(4)
+        q_dot_last = np.zeros(4)
+        q_pred = np.zeros(4)
+        q_dot_pred = np.zeros(4)
+        t_last_ns = 0
+        have_last = False
         try:
             for phase in phases:
                 ctrl = phase.controller
                 update, post, torque = ctrl.update, ctrl.post, ctrl.torque
+                # the law writes its row into its own records: the loop stamps the same row
+                records = ctrl.records
+                n_rec = records.shape[0]
+                hold_adaptation = getattr(ctrl, "hold_adaptation", None)
                 scale_of = phase.torque_scale
                 metrics = ctrl.metrics if phase.metrics is None else phase.metrics
                 k = 0
@@ -228,7 +254,13 @@ class RealtimeLoop:
                     t_sync = clock()
                     try:
                         q, q_dot = read()
+                        if consecutive_missing and hold_adaptation is not None:
+                            hold_adaptation(False)
                         consecutive_missing = 0
+                        q_last[:] = q
+                        q_dot_last[:] = q_dot
+                        t_last_ns = t_sync
+                        have_last = True
                     except FeedbackTimeout:
                         stats.feedback_missing += 1
                         consecutive_missing += 1
@@ -237,7 +269,13 @@ class RealtimeLoop:
                         if consecutive_missing >= self.max_missing:
                             result.stop_reason = f"feedback missing for {consecutive_missing} cycles in a row"
                             return result
-                        q, q_dot = hw.held()
+                        if have_last:
+                            predict_joints(q_last, q_dot_last, (t_sync - t_last_ns) * 1e-9, q_pred, q_dot_pred)
+                            q, q_dot = q_pred, q_dot_pred
+                        else:
+                            q, q_dot = hw.held()
+                        if hold_adaptation is not None:
+                            hold_adaptation(True)
                     t_fb = clock()
                     ri = due % n_rec
                     status = update(k, q, q_dot, ri)

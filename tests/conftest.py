@@ -32,7 +32,16 @@
 
 from __future__ import annotations
 
+import os
 import uuid
+from pathlib import Path
+
+# Bounds-check every numba kernel under test (numba does not by default): an index out of
+# range raises IndexError instead of corrupting memory silently. Kernels loaded from numba's
+# cache keep the flags they were compiled with, so the checked builds get a cache of their own.
+# Subprocesses the tests start inherit both settings.
+os.environ.setdefault("NUMBA_BOUNDSCHECK", "1")
+os.environ.setdefault("NUMBA_CACHE_DIR", str(Path(__file__).resolve().parent.parent / ".numba_cache" / "boundscheck"))
 from pathlib import Path
 
 import pytest

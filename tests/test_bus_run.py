@@ -131,10 +131,10 @@ def test_an_emulator_that_dies_leads_to_a_controlled_stop_with_a_clear_message(p
 
 def test_no_drives_on_the_bus_is_a_clear_error(uvcan_channel, tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "edcal", "run", "--interface", "uvcan", "--channel", uvcan_channel, "--lockstep", "--no-telemetry", "--duration", "1", "--json", str(tmp_path / "r.json")],
+        [sys.executable, "-m", "edcal", "run", "--interface", "uvcan", "--channel", uvcan_channel, "--lockstep", "--no-telemetry", "--duration", "1", "--discover-timeout", "1", "--json", str(tmp_path / "r.json")],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     result = json.loads((tmp_path / "r.json").read_text())
     assert out.returncode == 1
-    assert "NodesMissing" in result["stop_reason"] and "sent no heartbeat" in result["stop_reason"]
+    assert "NodesMissing" in result["stop_reason"] and "sent no heartbeat within 1.0 s" in result["stop_reason"]
     assert result["cycles"] == 0

@@ -169,7 +169,8 @@ def test_overrun_policies(policy, expect_missed):
     clock = FakeClock()
     plant = Plant(run.desc)
     hw = SlowOnce(plant, JointScaling.from_description(run.desc), clock, at=100, stall_ns=450_000)
-    loop = RealtimeLoop(hw, 10000.0, empty_records(64), policy=policy, clock_ns=clock, warn=lambda m: None)
+    run.controller.records = empty_records(64)
+    loop = RealtimeLoop(hw, 10000.0, policy=policy, clock_ns=clock, warn=lambda m: None)
     res = loop.run([Phase("track", run.controller, 300)])
     s = loop.stats
     assert s.overruns >= 1  # the stalled cycle ran past the next deadline

@@ -166,6 +166,11 @@ class Cia402Master:
         torque_entry = od0.entry(*cmd[1])
         self._torque_range = torque_entry.natural_range()
         self._sync_msg = can.Message(arbitration_id=cob.SYNC, data=b"", is_extended_id=False)
+        # A bus with a raw fast path (uvcan: recv_raw / send_raw / send_many) saves building
+        # a can.Message per frame on the 10 kHz path; any other python-can bus uses the
+        # standard calls. Frames that are not this cycle's feedback still go through
+        # _dispatch as can.Message objects.
+        self._raw = all(hasattr(bus, a) for a in ("recv_raw", "send_raw", "send_many"))
         self._rpdo_msgs = [
             can.Message(arbitration_id=cob.rpdo(self.setup.command_rpdo, nid),
                         data=bytes(self._command.size), is_extended_id=False)
@@ -561,6 +566,8 @@ class Cia402Master:
         :class:`DriveFault` / :class:`NmtStateChanged` / :class:`HeartbeatLost` when a
         drive reports one.
         """
+        if self._raw:
+            return self._read_raw()
         self._send(self._sync_msg)
         self.sync_count += 1
         clock = self.clock
@@ -597,6 +604,54 @@ class Cia402Master:
                     self.counters.stale_feedback += 1
             else:
                 self._dispatch(msg)
+                if self._pending_error is not None:
+                    self._raise_pending()
+        if self._heartbeat_watch and clock() - self._oldest_heartbeat > self.heartbeat_timeout_s:
+            self._check_heartbeats()
+        if self._pending_error is not None:
+            self._raise_pending()
+
+    def _read_raw(self) -> None:
+        """:meth:`read` over a bus's raw fast path (same behaviour, no can.Message for the
+        feedback frames)."""
+        bus = self.bus
+        try:
+            bus.send_raw(cob.SYNC, b"")
+        except can.CanError as exc:
+            raise BusError(f"cannot send on the CAN bus: {exc}") from exc
+        self.sync_count += 1
+        clock = self.clock
+        deadline = clock() + self.feedback_timeout_s
+        missing = self._all_mask
+        kind_of, node_of = self._kind, self._node
+        unpack = self._feedback.unpack_from
+        size = self._feedback.size
+        pos, vel = self.position_counts, self.velocity_counts_per_s
+        recv_raw = bus.recv_raw
+        while missing:
+            remaining = deadline - clock()
+            if remaining <= 0:
+                raise FeedbackTimeout([self.node_ids[i] for i in range(len(self.node_ids)) if missing >> i & 1],
+                                      self.sync_count, self.feedback_timeout_s)
+            try:
+                frame = recv_raw(remaining)
+            except can.CanError as exc:
+                raise BusError(f"cannot receive from the CAN bus: {exc}") from exc
+            if frame is None:
+                continue
+            cob_id, flags, data = frame
+            if flags == 0 and cob_id < 0x800 and kind_of[cob_id] == _FEEDBACK:
+                i = node_of[cob_id]
+                bit = 1 << i
+                if len(data) != size:
+                    self.counters.wrong_length += 1
+                elif missing & bit:
+                    pos[i], vel[i] = unpack(data)
+                    missing &= ~bit
+                else:
+                    self.counters.stale_feedback += 1
+            else:
+                self._dispatch(_raw_to_message(cob_id, flags, data))
                 if self._pending_error is not None:
                     self._raise_pending()
         if self._heartbeat_watch and clock() - self._oldest_heartbeat > self.heartbeat_timeout_s:
@@ -762,3 +817,20 @@ def open_bus(interface: str, channel: str, **kwargs) -> can.BusABC:
             f"cannot open CAN interface '{interface}' channel '{channel}': {exc}. Check the "
             "interface name (python-can's: socketcan, uvcan, virtual, ...) and that the channel "
             "exists (e.g. 'ip link show vcan0' for SocketCAN).") from exc
+
+
+def _raw_to_message(cob_id: int, flags: int, data) -> can.Message:
+    """A can.Message from a raw fast-path frame (uvcan FLAG_* bits)."""
+    from drivers.uvcan import wire
+
+    return can.Message(
+        arbitration_id=cob_id,
+        data=bytes(data),
+        is_extended_id=bool(flags & wire.FLAG_EXTENDED),
+        is_remote_frame=bool(flags & wire.FLAG_REMOTE),
+        is_error_frame=bool(flags & wire.FLAG_ERROR),
+        is_fd=bool(flags & wire.FLAG_FD),
+        bitrate_switch=bool(flags & wire.FLAG_BRS),
+        error_state_indicator=bool(flags & wire.FLAG_ESI),
+        check=False,
+    )

@@ -24,6 +24,7 @@ from edcal.commands._common import add_controller_config_argument, add_robot_arg
 from edcal.runs import write_json
 
 DEFAULT_RRD = "edcal-demo.rrd"
+DEMO_WATCHDOG_MS = 100.0
 
 
 def register(sub) -> None:
@@ -41,6 +42,9 @@ def register(sub) -> None:
     p.add_argument("--json", metavar="PATH", help="write the results (the keys of `edcal run`) as JSON ('-' for stdout)")
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate (default: 10 kHz)")
     p.add_argument("--lockstep", action="store_true", help="run in lock-step instead of real time")
+    p.add_argument("--sync-watchdog-ms", type=positive_float, default=DEMO_WATCHDOG_MS, metavar="MS",
+                   help=f"the drives fault after MS without a SYNC (default {DEMO_WATCHDOG_MS:g} ms: this shared machine stalls a process for tens "
+                        "of ms at times; a drive ships with 10 periods, 1 ms)")
     add_robot_argument(p)
     add_controller_config_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress display")
@@ -81,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     run_argv = edcal_argv(
         "run", "--interface", "uvcan", "--channel", channel, "--controller", args.controller, "--scenario", args.scenario,
         "--duration", repr(args.duration), "--json", str(work / "run.json"), "--progress-lines",
-        "--telemetry-listen", endpoint, "--telemetry-robot", robot_name, *common,
+        "--telemetry-listen", endpoint, "--telemetry-robot", robot_name, "--sync-watchdog-ms", repr(args.sync_watchdog_ms), *common,
     )  # fmt: skip
     if args.controller_config:
         run_argv += ["--controller-config", args.controller_config]

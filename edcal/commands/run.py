@@ -35,6 +35,7 @@ def register(sub) -> None:
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate (default: the configuration's, 10 kHz)")
     p.add_argument("--lockstep", action="store_true", help="lock-step: each cycle waits for the feedback, no deadlines (deterministic; the emulator must run with --lockstep)")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-' for stdout)")
+    p.add_argument("--discover-timeout", type=positive_float, default=10.0, metavar="S", help="wait this long for the four drives to answer (default 10 s)")
     add_robot_argument(p)
     add_controller_config_argument(p)
     rt = p.add_argument_group("real time")
@@ -43,6 +44,9 @@ def register(sub) -> None:
     rt.add_argument("--overrun-policy", choices=POLICIES, default="skip", help="after an overrun: skip to the next deadline (default) or catch up")
     rt.add_argument("--max-missing-feedback", type=int, default=10, metavar="N", help="stop after N cycles in a row without complete feedback (default 10)")
     rt.add_argument("--ramp", type=positive_float, default=0.2, metavar="S", help="torque ramp-down at the end or on a stop (default 0.2 s)")
+    rt.add_argument("--sync-watchdog-ms", type=positive_float, default=None, metavar="MS",
+                    help="configure the drives to fault after MS without a SYNC (default: 10 periods, 1 ms at 10 kHz, as a drive ships; "
+                         "a shared machine that stalls for tens of ms needs more, see edcal bench)")
     from rt_controller.telemetry.config import add_publisher_arguments
 
     add_publisher_arguments(p)
@@ -109,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
         rt_priority=args.rt_priority,
         options=options,
         telemetry=telemetry,
+        sync_watchdog_ms=args.sync_watchdog_ms,
+        discover_timeout_s=args.discover_timeout,
     )
     try:
         if args.progress_lines:

@@ -28,15 +28,20 @@ class CanHardware(HardwareInterface):
         node_ids=(1, 2, 3, 4),
         lockstep: bool = True,
         feedback_timeout_s: float | None = None,
-        discover_timeout_s: float = 2.0,
+        discover_timeout_s: float = 10.0,
         heartbeat_ms: int = 100,
+        sync_watchdog_periods: int = 10,
     ):
         period_us = int(round(1e6 / rate_hz))
-        self.setup = DriveSetup(cycle_period_us=period_us, heartbeat_ms=heartbeat_ms)
+        # The drives fault without a SYNC for this many nominal periods (their protection
+        # against a dead controller); 10 periods = 1 ms at 10 kHz, as a drive ships.
+        self.setup = DriveSetup(cycle_period_us=period_us, heartbeat_ms=heartbeat_ms, sync_watchdog_periods=int(sync_watchdog_periods))
         if feedback_timeout_s is None:
-            # lock-step: the emulator answers when it has integrated; be generous.
-            # real time: the feedback of this SYNC is useless after about a period.
-            feedback_timeout_s = 1.0 if lockstep else max(2.0 / rate_hz, 200e-6)
+            # Generous while configuring and enabling (and for every cycle in lock-step, where
+            # the emulator answers when it has integrated). A real-time run switches to a
+            # deadline of about a period with enter_cyclic() once the drives are enabled.
+            feedback_timeout_s = 1.0 if lockstep else 0.5
+        self.slow_feedback_timeout_s = feedback_timeout_s
         self.master = Cia402Master(bus, node_ids, setup=self.setup, feedback_timeout_s=feedback_timeout_s)
         self.scaling = scaling
         self.discover_timeout_s = discover_timeout_s
@@ -95,6 +100,10 @@ class CanHardware(HardwareInterface):
         m = self.master
         self.scaling.to_joint(m.position_counts, m.velocity_counts_per_s, self.q, self.q_dot)
         return self.q, self.q_dot
+
+    def warm_up(self) -> None:
+        """The unit conversions of the cyclic path, once (numba loads them on first call)."""
+        self.scaling.to_wire(np.zeros(len(self.q)), np.zeros(len(self.q), dtype=np.int64))
 
     def enter_cyclic(self, feedback_timeout_s: float) -> None:
         """Switch to the cyclic deadline (after the slow configuration and enable steps)."""
