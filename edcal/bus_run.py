@@ -73,7 +73,8 @@ def run_over_bus(
     life = RunLifecycle(hw, run.controller, opts, on_cycle=on_cycle)
     if stop_holder is not None:
         stop_holder.append(life)
-    rt = enter_realtime(cpu=cpu, rt_priority=rt_priority) if opts.realtime else None
+    # lock-step has no deadlines, but pinning still keeps the two processes off each other's CPU
+    rt = enter_realtime(cpu=cpu, rt_priority=rt_priority) if (opts.realtime or cpu is not None) else None
     t0 = time.perf_counter()
     try:
         report = life.run()

@@ -29,6 +29,7 @@ PR_SET_TIMERSLACK = 29
 @dataclass
 class RtSetup:
     cpu: int | None = None
+    previous_affinity: list[int] | None = None
     gc_disabled: bool = False
     memory_locked: bool = False
     timer_slack_ns: int | None = None
@@ -52,6 +53,7 @@ def enter_realtime(cpu: int | None = None, lock_memory: bool = True, rt_priority
     libc = _libc()
     if cpu is not None:
         try:
+            setup.previous_affinity = sorted(os.sched_getaffinity(0))
             os.sched_setaffinity(0, {cpu})
             setup.cpu = cpu
         except (OSError, ValueError) as exc:
@@ -79,8 +81,13 @@ def enter_realtime(cpu: int | None = None, lock_memory: bool = True, rt_priority
 
 
 def leave_realtime(setup: RtSetup) -> None:
-    """Undo what can be undone (garbage collector, scheduler, memory lock)."""
+    """Undo what can be undone (garbage collector, scheduler, memory lock, CPU affinity)."""
     gc.enable()
+    if setup.previous_affinity:
+        try:
+            os.sched_setaffinity(0, set(setup.previous_affinity))
+        except OSError:
+            pass
     gc.unfreeze()
     libc = _libc()
     if setup.memory_locked and libc is not None:

@@ -568,6 +568,19 @@ class Cia402Master:
         """
         if self._raw:
             return self._read_raw()
+        # drain what arrived before this SYNC (late feedback of an earlier one: see _read_raw)
+        msg = self._recv(0.0)
+        while msg is not None:
+            cob_id = msg.arbitration_id
+            if (cob_id < 0x800 and self._kind[cob_id] == _FEEDBACK and not msg.is_remote_frame
+                    and not msg.is_extended_id and not msg.is_error_frame):
+                if len(msg.data) != self._feedback.size:
+                    self.counters.wrong_length += 1
+                else:
+                    self.counters.stale_feedback += 1
+            else:
+                self._dispatch(msg)
+            msg = self._recv(0.0)
         self._send(self._sync_msg)
         self.sync_count += 1
         clock = self.clock
@@ -615,19 +628,33 @@ class Cia402Master:
         """:meth:`read` over a bus's raw fast path (same behaviour, no can.Message for the
         feedback frames)."""
         bus = self.bus
+        recv_raw = bus.recv_raw
+        kind_of, node_of = self._kind, self._node
+        # Whatever is queued now arrived before this SYNC: feedback among it is late (of an
+        # earlier SYNC) and must not pass for this one's, or the loop would run a period
+        # behind from then on. Drain it (other frames are handled as usual).
         try:
+            frame = recv_raw(0.0)
+            while frame is not None:
+                cob_id, flags, data = frame
+                if flags == 0 and cob_id < 0x800 and kind_of[cob_id] == _FEEDBACK:
+                    if len(data) != self._feedback.size:
+                        self.counters.wrong_length += 1
+                    else:
+                        self.counters.stale_feedback += 1
+                else:
+                    self._dispatch(_raw_to_message(cob_id, flags, data))
+                frame = recv_raw(0.0)
             bus.send_raw(cob.SYNC, b"")
         except can.CanError as exc:
-            raise BusError(f"cannot send on the CAN bus: {exc}") from exc
+            raise BusError(f"CAN bus failure: {exc}") from exc
         self.sync_count += 1
         clock = self.clock
         deadline = clock() + self.feedback_timeout_s
         missing = self._all_mask
-        kind_of, node_of = self._kind, self._node
         unpack = self._feedback.unpack_from
         size = self._feedback.size
         pos, vel = self.position_counts, self.velocity_counts_per_s
-        recv_raw = bus.recv_raw
         while missing:
             remaining = deadline - clock()
             if remaining <= 0:
@@ -688,6 +715,10 @@ class Cia402Master:
                 return
             for i, msg in enumerate(self._rpdo_msgs):
                 pack_into(msg.data, 0, int(cw[i]), int(tq[i]))
+            if self._raw:
+                self.bus.send_many(self._rpdo_msgs)  # one write per peer for the cycle's RPDOs
+                return
+            for msg in self._rpdo_msgs:
                 send(msg)
         except can.CanError as exc:
             raise BusError(f"cannot send on the CAN bus: {exc}") from exc

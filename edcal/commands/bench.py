@@ -41,16 +41,17 @@ def _cpus():
 
 def _closed_loop(controller: str, duration: float, lockstep: bool, emu_cpu, ctl_cpu, work: Path) -> dict:
     from edcal.bus_run import run_over_bus
+    from rt_controller.lifecycle import LifecycleOptions
 
     channel = f"bench{os.getpid() % 100000}{'l' if lockstep else 'r'}"
     argv = edcal_argv("emulate", "--interface", "uvcan", "--channel", channel, "--quiet", "--json", str(work / f"emu-{channel}.json"))
     if lockstep:
         argv.append("--lockstep")
-    elif emu_cpu is not None:
+    if emu_cpu is not None:
         argv += ["--cpu", str(emu_cpu)]
     emu = Child("emulator", argv, stdout=open(work / f"emu-{channel}.log", "w"), stderr=open(work / f"emu-{channel}.err", "w"))
     try:
-        return run_over_bus("uvcan", channel, controller, "nominal", duration, lockstep=lockstep, cpu=None if lockstep else ctl_cpu)
+        return run_over_bus("uvcan", channel, controller, "nominal", duration, lockstep=lockstep, cpu=ctl_cpu, sync_watchdog_ms=100.0, options=LifecycleOptions(max_missing_feedback=300))
     finally:
         emu.stop()
 
