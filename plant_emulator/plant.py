@@ -181,10 +181,11 @@ def integrate_steps(geo, pp, dp, state, n, h, duration, work):
 
 
 @njit(cache=True)
-def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, prev_counts, out_pos, out_vel, out_torque, out_limited, work, elapsed):
-    """One SYNC (see the module docstring). ``elapsed`` <= 0: lock-step, integrate exactly one
-    period; > 0: real time, integrate the wall time since the last call in fixed sub-steps.
-    Returns False if the mechanism left the workspace (the state is then frozen)."""
+def plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, out_vel, out_torque, work, elapsed):
+    """First half of a SYNC: integrate up to it under the torque that was active, then latch
+    the encoders and the drives' velocity estimate. ``elapsed`` <= 0: lock-step, exactly one
+    period; > 0: real time, the wall time since the last call in fixed sub-steps. Returns False
+    if the mechanism left the workspace (the state is then frozen)."""
     period = dp[DP_PERIOD]
     ok = True
     if state[ST_STARTED] != 0.0 and state[ST_FAILED] == 0.0:
@@ -196,22 +197,6 @@ def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, pre
             since = state[ST_SINCE_SAMPLE]
     else:
         since = period
-    i2t_max = dp[DP_I2T_MAX]
-    for i in range(4):
-        target = 0.0
-        if enabled[i]:
-            target = directions[i] * units.micro_nm_to_nm(target_unm[i])
-        limit = dp[DP_PEAK] if state[ST_I2T + i] < i2t_max else dp[DP_CONTINUOUS]
-        limited = False
-        if target > limit:
-            target = limit
-            limited = True
-        elif target < -limit:
-            target = -limit
-            limited = True
-        state[ST_TORQUE_COMMAND + i] = target
-        out_limited[i] = limited
-    # encoders and velocity estimate at t_k
     q = work[6]
     status = kin.ik(geo, state[ST_POSE : ST_POSE + 3], q)
     if status != kin.IK_OK:
@@ -234,6 +219,38 @@ def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, pre
     return ok and state[ST_FAILED] == 0.0
 
 
+@njit(cache=True)
+def plant_apply(dp, state, target_unm, enabled, directions, out_limited):
+    """Second half of a SYNC: the drives apply their new target torques (micro N m, drive
+    axis): zero with the power stage off, clamped to the peak torque, folded back to the
+    continuous torque while the I^2 t accumulator is exhausted. Applying after sampling is
+    the same physics as before: the sample does not depend on the command of the same
+    instant (the lagged torque is continuous)."""
+    i2t_max = dp[DP_I2T_MAX]
+    for i in range(4):
+        target = 0.0
+        if enabled[i]:
+            target = directions[i] * units.micro_nm_to_nm(target_unm[i])
+        limit = dp[DP_PEAK] if state[ST_I2T + i] < i2t_max else dp[DP_CONTINUOUS]
+        limited = False
+        if target > limit:
+            target = limit
+            limited = True
+        elif target < -limit:
+            target = -limit
+            limited = True
+        state[ST_TORQUE_COMMAND + i] = target
+        out_limited[i] = limited
+
+
+@njit(cache=True)
+def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, prev_counts, out_pos, out_vel, out_torque, out_limited, work, elapsed):
+    """One SYNC: :func:`plant_sample` then :func:`plant_apply`."""
+    ok = plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, out_vel, out_torque, work, elapsed)
+    plant_apply(dp, state, target_unm, enabled, directions, out_limited)
+    return ok
+
+
 # Layout of the two buffers that carry everything one SYNC needs, so that the per-cycle call
 # passes four arrays (numba's dispatch costs ~80 ns per argument).
 F_GEO = 0
@@ -249,6 +266,31 @@ I_PREV = 8
 I_POS = 12
 I_VEL = 16
 I_SIZE = 20
+
+
+@njit(cache=True)
+def plant_sample_packed(fbuf, ibuf, elapsed):
+    """:func:`plant_sample` on the packed buffers of a :class:`Plant`."""
+    return plant_sample(
+        fbuf[F_GEO:F_PP],
+        fbuf[F_PP:F_DP],
+        fbuf[F_DP:F_STATE],
+        fbuf[F_STATE:F_TORQUE],
+        ibuf[I_OFFSETS:I_DIRECTIONS],
+        ibuf[I_DIRECTIONS:I_PREV],
+        ibuf[I_PREV:I_POS],
+        ibuf[I_POS:I_VEL],
+        ibuf[I_VEL:I_SIZE],
+        fbuf[F_TORQUE:F_WORK],
+        fbuf[F_WORK:F_SIZE].reshape((14, 4)),
+        elapsed,
+    )
+
+
+@njit(cache=True)
+def plant_apply_packed(fbuf, ibuf, out_limited, target_unm, enabled):
+    """:func:`plant_apply` on the packed buffers of a :class:`Plant`."""
+    plant_apply(fbuf[F_DP:F_STATE], fbuf[F_STATE:F_TORQUE], target_unm, enabled, ibuf[I_DIRECTIONS:I_PREV], out_limited)
 
 
 @njit(cache=True)
@@ -341,6 +383,24 @@ class Plant:
         self.ok = plant_sync_packed(self._f, self._i, self.feedback.torque_limited, target_torque_unm, enabled, elapsed_s)
         return self.feedback
 
+    def sample(self, elapsed_s: float = 0.0) -> Feedback:
+        """The first half of :meth:`sync`: integrate up to this SYNC and latch the encoders
+        (``feedback.torque_limited`` is set by :meth:`apply`). An emulator can send the
+        feedback before it does the drives' bookkeeping and applies the new commands."""
+        self.ok = plant_sample_packed(self._f, self._i, elapsed_s)
+        return self.feedback
+
+    def apply(self, target_torque_unm: np.ndarray, enabled: np.ndarray) -> np.ndarray:
+        """The second half of :meth:`sync`: apply the new target torques; returns
+        ``feedback.torque_limited``."""
+        plant_apply_packed(self._f, self._i, self.feedback.torque_limited, target_torque_unm, enabled)
+        return self.feedback.torque_limited
+
+    @property
+    def cycle_period_s(self) -> float:
+        """The nominal SYNC period the plant was built for [s]."""
+        return float(self.dp[DP_PERIOD])
+
     def advance(self, elapsed_s: float) -> bool:
         """Real time, between SYNCs: integrate ``elapsed_s`` wall seconds under the active
         command in fixed sub-steps (the remainder of a sub-step carries over), so the robot
@@ -393,4 +453,6 @@ def warm_up(desc: RobotDescription) -> None:
     scratch.sync(zero, off)
     scratch.sync(zero, off)
     scratch.sync(zero, off, elapsed_s=1e-4)
+    scratch.sample(1e-4)
+    scratch.apply(zero, off)
     scratch.advance(1e-4)

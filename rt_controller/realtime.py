@@ -238,20 +238,23 @@ class RealtimeLoop:
                         return result
                     if realtime:
                         deadline = t0 + (due - first_due) * period
-                        now = clock()
-                        if now > deadline + period and self.policy == "skip":
-                            # this cycle cannot start on time: skip to the next deadline ahead
-                            behind = (now - deadline) // period
+                        while clock() < deadline:
+                            pass
+                        t_sync = clock()
+                        # Decide lateness on the SYNC's own time stamp: a stall can fall
+                        # anywhere, also between a check and the SYNC.
+                        if t_sync > deadline + period and self.policy == "skip":
+                            # this cycle cannot run on time: skip to the deadline now current
+                            behind = (t_sync - deadline) // period
                             due += behind
                             k += behind
                             stats.missed_deadlines += behind
-                            self._throttled_warning(now, f"control loop {behind} cycle(s) behind: skipped them")
+                            self._throttled_warning(t_sync, f"control loop {behind} cycle(s) behind: skipped them")
                             if k >= phase.n_cycles:
                                 break
                             deadline = t0 + (due - first_due) * period
-                        while clock() < deadline:
-                            pass
-                    t_sync = clock()
+                    else:
+                        t_sync = clock()
                     try:
                         q, q_dot = read()
                         if consecutive_missing and hold_adaptation is not None:

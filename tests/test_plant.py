@@ -222,3 +222,21 @@ def test_friction_brings_the_robot_to_rest():
     for _ in range(20000):
         p.sync(zero, OFF)
     assert np.all(np.abs(p.pose_dot) < 1e-6)
+
+
+def test_sample_then_apply_is_the_same_sync():
+    """An emulator may answer a SYNC (sample) before it applies the new commands: the two
+    halves give the same feedback and state as one sync, bit for bit."""
+    a, b = Plant(DESC), Plant(DESC)
+    rng = np.random.default_rng(1)
+    for _ in range(3000):
+        target = (rng.normal(size=4) * 2e6).astype(np.int64)
+        fa = a.sync(target, ON)
+        pa, va, ta = fa.position_counts.copy(), fa.velocity_counts_per_s.copy(), fa.torque_actual_nm.copy()
+        fb = b.sample()
+        np.testing.assert_array_equal(fb.position_counts, pa)
+        np.testing.assert_array_equal(fb.velocity_counts_per_s, va)
+        np.testing.assert_array_equal(fb.torque_actual_nm, ta)
+        np.testing.assert_array_equal(b.apply(target, ON), fa.torque_limited)
+    np.testing.assert_array_equal(a.state, b.state)
+    assert a.cycle_period_s == PERIOD
