@@ -74,10 +74,11 @@ def micro_nm_to_nm(torque_unm):
 
 @njit(cache=True)
 def feedback_to_joint(position_counts, velocity_counts, counts_per_rev, offsets, directions, q_out, q_dot_out):
-    """Joint positions/velocities [rad, rad/s] of all joints from drive feedback (arrays)."""
+    """Joint positions/velocities [rad, rad/s] of all joints from drive feedback (arrays;
+    ``counts_per_rev`` per joint)."""
     for i in range(position_counts.shape[0]):
-        q_out[i] = counts_to_rad(position_counts[i], counts_per_rev, offsets[i], directions[i])
-        q_dot_out[i] = counts_per_s_to_rad_per_s(velocity_counts[i], counts_per_rev, directions[i])
+        q_out[i] = counts_to_rad(position_counts[i], counts_per_rev[i], offsets[i], directions[i])
+        q_dot_out[i] = counts_per_s_to_rad_per_s(velocity_counts[i], counts_per_rev[i], directions[i])
 
 
 @njit(cache=True)

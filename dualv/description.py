@@ -70,8 +70,11 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
         "min_leg_transmission": ("frac", ""),
     },
     "scenarios.payload": {"mass": ("nonneg", "kg"), "inertia": ("nonneg", "kg m^2")},
-    "joints": {"offset_counts": ("int4", "counts"), "direction": ("sign4", "")},
+    "joints": {"offset_counts": ("int4", "counts"), "direction": ("sign4", ""), "counts_per_rev": ("posint4", "counts/rev")},
 }
+
+#: Fields a description may leave out, and what they default to.
+_OPTIONAL = {"joints.counts_per_rev": "the [encoder] resolution for every joint"}
 
 
 @dataclass(frozen=True)
@@ -124,7 +127,12 @@ class RobotDescription:
     payload_inertia: float
     joint_offset_counts: np.ndarray  # (4,) int
     joint_direction: np.ndarray  # (4,) int
+    joint_counts_per_rev: np.ndarray = None  # (4,) int; None: the [encoder] resolution
     sources: dict[str, str] = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.joint_counts_per_rev is None:
+            object.__setattr__(self, "joint_counts_per_rev", np.full(4, self.counts_per_rev, dtype=np.int64))
 
     # ----------------------------------------------------------------- derived values
     @property
@@ -225,7 +233,8 @@ def description_from_dict(data: dict[str, Any], origin: str = "<dict>") -> Robot
         for key, (kind, unit) in fields.items():
             dotted = f"{section}.{key}"
             if key not in table:
-                problems.append(f"{dotted}: missing (expected {kind_text(kind)}{unit_text(unit)})")
+                if dotted not in _OPTIONAL:
+                    problems.append(f"{dotted}: missing (expected {kind_text(kind)}{unit_text(unit)})")
                 continue
             raw, src, err = unwrap(table[key])
             if err:
@@ -318,6 +327,7 @@ def description_from_dict(data: dict[str, Any], origin: str = "<dict>") -> Robot
         payload_inertia=v["scenarios.payload.inertia"],
         joint_offset_counts=np.asarray(v["joints.offset_counts"], dtype=np.int64),
         joint_direction=np.asarray(v["joints.direction"], dtype=np.int64),
+        joint_counts_per_rev=np.asarray(v["joints.counts_per_rev"], dtype=np.int64) if "joints.counts_per_rev" in v else None,
         sources=sources,
     )
 

@@ -85,6 +85,10 @@ def check(kind: str, raw: Any, unit: str) -> tuple[Any, str | None]:
         if not isinstance(raw, list) or len(raw) != 4 or not all(x in (-1, 1) and not isinstance(x, bool) for x in raw):
             return None, "must be four values, each -1 or +1 (one per leg)"
         return [int(x) for x in raw], None
+    if kind == "posint4":
+        if not isinstance(raw, list) or len(raw) != 4 or not all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in raw):
+            return None, "must be four positive integers (one per joint)"
+        return [int(x) for x in raw], None
     if kind == "int4":
         if not isinstance(raw, list) or len(raw) != 4 or not all(isinstance(x, int) and not isinstance(x, bool) for x in raw):
             return None, "must be four integers (one per joint)"
@@ -105,6 +109,7 @@ def kind_text(kind: str) -> str:
         "base4x2": "four [x, y] pairs",
         "sign4": "four signs (-1 or +1)",
         "int4": "four integers",
+        "posint4": "four positive integers",
     }[kind]
 
 

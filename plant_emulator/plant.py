@@ -49,8 +49,7 @@ DP_TORQUE_LAG = 2  # [s]; 0 = no lag
 DP_PEAK = 3  # [N m]
 DP_CONTINUOUS = 4  # [N m]
 DP_I2T_MAX = 5  # (peak^2 - continuous^2) * i2t_time
-DP_COUNTS_PER_REV = 6
-DP_SIZE = 7
+DP_SIZE = 6
 
 
 @dataclass
@@ -181,7 +180,7 @@ def integrate_steps(geo, pp, dp, state, n, h, duration, work):
 
 
 @njit(cache=True)
-def plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, out_vel, out_torque, work, elapsed):
+def plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, out_vel, out_torque, work, elapsed, cpr):
     """First half of a SYNC: integrate up to it under the torque that was active, then latch
     the encoders and the drives' velocity estimate. ``elapsed`` <= 0: lock-step, exactly one
     period; > 0: real time, the wall time since the last call in fixed sub-steps. Returns False
@@ -202,10 +201,9 @@ def plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, 
     if status != kin.IK_OK:
         state[ST_FAILED] = 1.0
         ok = False
-    cpr = dp[DP_COUNTS_PER_REV]
     first = state[ST_STARTED] == 0.0
     for i in range(4):
-        c = units.rad_to_counts(q[i], cpr, offsets[i], directions[i]) if status == kin.IK_OK else prev_counts[i]
+        c = units.rad_to_counts(q[i], cpr[i], offsets[i], directions[i]) if status == kin.IK_OK else prev_counts[i]
         if first or since <= 0.0:
             # no sample yet, or no plant time elapsed since the last one: keep the estimate
             out_vel[i] = 0 if first else out_vel[i]
@@ -244,9 +242,9 @@ def plant_apply(dp, state, target_unm, enabled, directions, out_limited):
 
 
 @njit(cache=True)
-def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, prev_counts, out_pos, out_vel, out_torque, out_limited, work, elapsed):
+def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, prev_counts, out_pos, out_vel, out_torque, out_limited, work, elapsed, cpr):
     """One SYNC: :func:`plant_sample` then :func:`plant_apply`."""
-    ok = plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, out_vel, out_torque, work, elapsed)
+    ok = plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, out_vel, out_torque, work, elapsed, cpr)
     plant_apply(dp, state, target_unm, enabled, directions, out_limited)
     return ok
 
@@ -259,7 +257,8 @@ F_DP = F_PP + dyn.PP_SIZE
 F_STATE = F_DP + DP_SIZE
 F_TORQUE = F_STATE + ST_SIZE
 F_WORK = F_TORQUE + 4
-F_SIZE = F_WORK + 14 * 4
+F_CPR = F_WORK + 14 * 4  # encoder counts per revolution, per joint
+F_SIZE = F_CPR + 4
 I_OFFSETS = 0
 I_DIRECTIONS = 4
 I_PREV = 8
@@ -282,8 +281,9 @@ def plant_sample_packed(fbuf, ibuf, elapsed):
         ibuf[I_POS:I_VEL],
         ibuf[I_VEL:I_SIZE],
         fbuf[F_TORQUE:F_WORK],
-        fbuf[F_WORK:F_SIZE].reshape((14, 4)),
+        fbuf[F_WORK:F_CPR].reshape((14, 4)),
         elapsed,
+        fbuf[F_CPR:F_SIZE],
     )
 
 
@@ -310,8 +310,9 @@ def plant_sync_packed(fbuf, ibuf, out_limited, target_unm, enabled, elapsed):
         ibuf[I_VEL:I_SIZE],
         fbuf[F_TORQUE:F_WORK],
         out_limited,
-        fbuf[F_WORK:F_SIZE].reshape((14, 4)),
+        fbuf[F_WORK:F_CPR].reshape((14, 4)),
         elapsed,
+        fbuf[F_CPR:F_SIZE],
     )
 
 
@@ -345,7 +346,8 @@ class Plant:
         self.pp = self._f[F_PP:F_DP]
         self.dp = self._f[F_DP:F_STATE]
         self.state = self._f[F_STATE:F_TORQUE]
-        self._work = self._f[F_WORK:F_SIZE].reshape((14, 4))
+        self._work = self._f[F_WORK:F_CPR].reshape((14, 4))
+        self._f[F_CPR:F_SIZE] = desc.joint_counts_per_rev
         self.geo[:] = desc.geometry()
         self.pp[:] = dyn.plant_parameters(desc, scenario, friction=friction, gravity=gravity)
         self.dp[DP_PERIOD] = cycle_period_s
@@ -354,7 +356,6 @@ class Plant:
         self.dp[DP_PEAK] = desc.peak_torque
         self.dp[DP_CONTINUOUS] = desc.continuous_torque
         self.dp[DP_I2T_MAX] = (desc.peak_torque**2 - desc.continuous_torque**2) * desc.i2t_time
-        self.dp[DP_COUNTS_PER_REV] = desc.counts_per_rev
         self.offsets = self._i[I_OFFSETS:I_DIRECTIONS]
         self.directions = self._i[I_DIRECTIONS:I_PREV]
         self._prev_counts = self._i[I_PREV:I_POS]

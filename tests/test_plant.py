@@ -240,3 +240,17 @@ def test_sample_then_apply_is_the_same_sync():
         np.testing.assert_array_equal(b.apply(target, ON), fa.torque_limited)
     np.testing.assert_array_equal(a.state, b.state)
     assert a.cycle_period_s == PERIOD
+
+
+def test_each_joint_has_its_own_encoder_resolution():
+    from rt_controller.hardware.base import JointScaling
+
+    mixed = dataclasses.replace(DESC, joint_counts_per_rev=np.array([1_280_000, 640_000, 1_280_000, 2_560_000]))
+    p = Plant(mixed)
+    fb = p.sync(np.zeros(4, dtype=np.int64), OFF)
+    q_true = p.joint_positions()
+    np.testing.assert_array_equal(fb.position_counts, np.floor(q_true * mixed.joint_counts_per_rev / (2 * np.pi)).astype(np.int64))
+    q, q_dot = np.empty(4), np.empty(4)
+    JointScaling.from_description(mixed).to_joint(fb.position_counts, fb.velocity_counts_per_s, q, q_dot)
+    # the controller reads each joint back to within one count of that joint's encoder
+    assert np.all(np.abs(q - q_true) <= 2 * np.pi / mixed.joint_counts_per_rev)

@@ -17,14 +17,15 @@ class JointScaling:
     """Encoder resolution, zero offsets and directions of the four joints (robot description
     sections [encoder] and [joints])."""
 
-    def __init__(self, counts_per_rev: float, offsets, directions):
-        self.counts_per_rev = float(counts_per_rev)
+    def __init__(self, counts_per_rev, offsets, directions):
+        """``counts_per_rev``: one value for every joint, or one per joint."""
+        self.counts_per_rev = np.broadcast_to(np.asarray(counts_per_rev, dtype=float), (4,)).copy()
         self.offsets = np.asarray(offsets, dtype=np.int64).copy()
         self.directions = np.asarray(directions, dtype=np.int64).copy()
 
     @classmethod
     def from_description(cls, desc) -> "JointScaling":
-        return cls(desc.counts_per_rev, desc.joint_offset_counts, desc.joint_direction)
+        return cls(desc.joint_counts_per_rev, desc.joint_offset_counts, desc.joint_direction)
 
     def to_joint(self, position_counts, velocity_counts, q_out, q_dot_out) -> None:
         units.feedback_to_joint(position_counts, velocity_counts, self.counts_per_rev, self.offsets, self.directions, q_out, q_dot_out)
