@@ -82,7 +82,7 @@ def test_a_lockstep_run_over_the_bus_reproduces_the_simulation_to_the_last_digit
     assert stop(emu) == 0
     report = json.loads(emu_report.read_text())
     assert report["unknown_id"] == 0 and report["error_frames"] == 0
-    assert all(n["cia402_state"] != "OPERATION ENABLED" for n in report["nodes"])
+    assert all(n["cia402_state"] == "READY_TO_SWITCH_ON" for n in report["nodes"]), report["nodes"]  # disabled at the end
 
 
 def test_sigint_stops_safely_and_still_writes_the_results(processes, uvcan_channel, tmp_path):
@@ -99,7 +99,7 @@ def test_sigint_stops_safely_and_still_writes_the_results(processes, uvcan_chann
     assert result["stable"] is False  # the scenario did not complete
     stop(emu)
     nodes = json.loads(emu_report.read_text())["nodes"]
-    assert all(n["cia402_state"] != "OPERATION ENABLED" and not n["faults"] for n in nodes)
+    assert all(n["cia402_state"] == "READY_TO_SWITCH_ON" and not n["faults"] for n in nodes), nodes
 
 
 def test_a_controller_that_dies_leaves_the_drives_to_fault_by_their_watchdog(processes, uvcan_channel, tmp_path):
@@ -112,7 +112,7 @@ def test_a_controller_that_dies_leaves_the_drives_to_fault_by_their_watchdog(pro
     stop(emu)
     nodes = json.loads(emu_report.read_text())["nodes"]
     assert all(n["faults"] for n in nodes), nodes
-    assert all(n["cia402_state"] in ("FAULT", "FAULT REACTION ACTIVE") for n in nodes)
+    assert all(n["cia402_state"] in ("FAULT", "FAULT_REACTION_ACTIVE") for n in nodes)
 
 
 def test_an_emulator_that_dies_leads_to_a_controlled_stop_with_a_clear_message(processes, uvcan_channel, tmp_path):

@@ -31,9 +31,12 @@ def register(sub) -> None:
     p.add_argument("--channel", required=True, help="python-can channel (e.g. vcan0, can0)")
     p.add_argument("--controller", choices=CONTROLLERS, default="edcal", help="control law (default: edcal)")
     p.add_argument("--scenario", choices=("nominal", "payload"), default="nominal", help="what the robot carries (reported lumped values)")
-    p.add_argument("--duration", type=positive_float, default=DEFAULT_DURATION_S, metavar="S", help="seconds of trajectory (default: 20)")
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="seconds of trajectory (default: 20; with --torque-off: until Ctrl-C)")
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate (default: the configuration's, 10 kHz)")
     p.add_argument("--lockstep", action="store_true", help="lock-step: each cycle waits for the feedback, no deadlines (deterministic; the emulator must run with --lockstep)")
+    p.add_argument("--torque-off", action="store_true",
+                   help="commissioning: configure and start the drives but never enable them or send a torque; read the encoders, "
+                        "print the pose once a second and publish telemetry, so you can move the robot by hand and watch the model follow")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-' for stdout)")
     p.add_argument("--discover-timeout", type=positive_float, default=10.0, metavar="S", help="wait this long for the four drives to answer (default 10 s)")
     add_robot_argument(p)
@@ -80,6 +83,10 @@ def start_telemetry(args, meta: dict):
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.torque_off:
+        return run_torque_off(args)
+    if args.duration is None:
+        args.duration = DEFAULT_DURATION_S
     from edcal.bus_run import run_over_bus
     from edcal.runs import prepare_run
 
@@ -175,3 +182,46 @@ def print_timing(c, result: dict) -> None:
         f"deadline misses {result['deadline_miss_pct']:.3f} % ({result['missed_deadlines']} skipped, {result['overruns']} overruns "
         f"of {result['cycles_due']} cycles); feedback missing in {result['feedback_missing']} cycles"
     )
+
+
+def run_torque_off(args) -> int:
+    from dualv.description import load_description
+    from edcal.commissioning import run_torque_off as commission
+    from rt_controller.config import load_controller_config
+
+    desc = load_description(args.robot)
+    rate = args.rate if args.rate is not None else load_controller_config("pd", args.controller_config).rate_hz
+    publisher = start_telemetry(args, {"controller": "none (torque off)", "scenario": "commissioning", "rate_hz": rate,
+                                       "theta_lumped": [float(x) for x in desc.lumped_theta()], "description": desc.name, "mode": "torque-off"})
+    telemetry = _Telemetry(publisher) if publisher is not None else None
+    quiet = args.quiet or args.json == "-"
+    err = sys.stderr.fileno()
+
+    def report(pose, q):
+        if not quiet:
+            import math
+
+            line = (f"x {pose[0] * 1e3:+8.3f} mm  y {pose[1] * 1e3:+8.3f} mm  alpha {math.degrees(pose[2]):+7.3f} deg   "
+                    f"q [deg] " + " ".join(f"{math.degrees(v):+8.3f}" for v in q))
+            os.write(err, line.encode() + b"\n")
+
+    try:
+        result = commission(args.interface, args.channel, args.robot, rate, args.duration, telemetry=telemetry, report=report,
+                            cpu=args.cpu, discover_timeout_s=args.discover_timeout)
+    finally:
+        if publisher is not None:
+            stats = publisher.close()
+    if publisher is not None:
+        result["telemetry"] = stats.to_dict()
+    if args.json:
+        write_json(args.json, result)
+    if args.json != "-":
+        c = console()
+        c.print(f"torque off: {result['samples']} samples at {result['rate_hz']:.0f} Hz, {result['command_frames_sent']} command frames sent, "
+                f"{result['fk_failures']} FK failures; stop: {result['stop_reason']}")
+        if result["pose_mm_deg"]:
+            p = result["pose_mm_deg"]
+            c.print(f"last pose: x {p[0]:+.3f} mm, y {p[1]:+.3f} mm, alpha {p[2]:+.3f} deg")
+        for e in result["errors"]:
+            c.print(f"error: {e}")
+    return 0 if not result["errors"] and result["fk_failures"] == 0 else 1

@@ -31,7 +31,10 @@ class CanHardware(HardwareInterface):
         discover_timeout_s: float = 10.0,
         heartbeat_ms: int = 100,
         sync_watchdog_periods: int = 10,
+        torque_off: bool = False,
     ):
+        """``torque_off``: commissioning; the drives are configured and started but never
+        enabled, and no command frame (RPDO) is ever sent: only SYNC, to read the encoders."""
         period_us = int(round(1e6 / rate_hz))
         # The drives fault without a SYNC for this many nominal periods (their protection
         # against a dead controller); 10 periods = 1 ms at 10 kHz, as a drive ships.
@@ -50,6 +53,8 @@ class CanHardware(HardwareInterface):
         self.torque_unm = np.zeros(len(node_ids), dtype=np.int64)
         self.discovered: dict = {}
         self.active = False
+        self.torque_off = torque_off
+        self.command_frames_sent = 0  # RPDOs handed to the bus by write()
 
     # -- life cycle ---------------------------------------------------------------------
     def configure(self) -> None:
@@ -58,6 +63,8 @@ class CanHardware(HardwareInterface):
         self.master.start()
 
     def activate(self) -> None:
+        if self.torque_off:
+            return  # commissioning: never enable
         m = self.master
         m.refresh_statuswords()
         from drivers.cia402.statemachine import State, decode_state
@@ -72,6 +79,12 @@ class CanHardware(HardwareInterface):
         fault them if the bus is gone)."""
         self.active = False
         m = self.master
+        if self.torque_off:
+            try:
+                m.stop()
+            except DriveError:
+                pass
+            return
         try:
             self.torque_unm[:] = 0
             m.write(self.torque_unm)
@@ -110,8 +123,11 @@ class CanHardware(HardwareInterface):
         self.master.feedback_timeout_s = feedback_timeout_s
 
     def write(self, torque_nm) -> None:
+        if self.torque_off:
+            return  # commissioning: no RPDO, ever
         self.scaling.to_wire(torque_nm, self.torque_unm)
         self.master.write(self.torque_unm)
+        self.command_frames_sent += len(self.torque_unm)
 
     def close(self) -> None:
         self.master.close()
