@@ -108,3 +108,42 @@ def test_commissioning_never_enables_nor_commands_and_follows_the_robot(processe
     x, y, a = result["pose_mm_deg"]
     assert (x, y, a) == pytest.approx((12.0, -7.0, 3.0), abs=0.01)
     assert result["fk_failures"] == 0
+
+
+def robot_with_offsets(tmp_path: Path, offsets) -> Path:
+    from edcal.commands.home import with_offsets
+
+    path = tmp_path / "wired.toml"
+    path.write_text(with_offsets(default_description_path().read_text(), offsets))
+    return path
+
+
+def test_homing_finds_the_offsets_and_the_check_confirms_them(processes, uvcan_channel, tmp_path):
+    # the emulated drives count from an arbitrary zero, as incremental encoders do after power-up
+    true_offsets = [123_456, -20_000, 3_000, -999_999]
+    emu = subprocess.Popen(
+        [sys.executable, "-m", "edcal", "emulate", "--interface", "uvcan", "--channel", uvcan_channel, "--lockstep", "--quiet",
+         "--robot", str(robot_with_offsets(tmp_path, true_offsets))],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    processes.append(emu)
+
+    def home(*extra):
+        return subprocess.run([sys.executable, "-m", "edcal", "home", "--interface", "uvcan", "--channel", uvcan_channel, "--pose", "0,0,0", "--json", *extra],
+                              capture_output=True, text=True, timeout=120)  # fmt: skip
+
+    # the shipped description (offsets 0) is wrong for these drives
+    check = home("--check")
+    assert check.returncode == 1, check.stderr
+    assert json.loads(check.stdout)["current_offsets_ok"] is False
+    # homing at the reference pose finds the drives' offsets and writes them
+    new_file = tmp_path / "homed.toml"
+    found = home("--write", str(new_file))
+    assert found.returncode == 0, found.stderr
+    assert json.loads(found.stdout)["new_offsets"] == true_offsets
+    # and the check with the new description passes
+    again = home("--check", "--robot", str(new_file))
+    assert again.returncode == 0, again.stderr
+    result = json.loads(again.stdout)
+    assert result["current_offsets_ok"] is True
+    assert max(abs(v) for v in result["error_mm_deg"][:2]) < 0.005
