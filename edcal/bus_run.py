@@ -19,6 +19,46 @@ from rt_controller.telemetry.record import empty_records
 RING_ROWS = 4096
 
 
+#: python-can interfaces without physical bit timing (nothing to budget).
+VIRTUAL_INTERFACES = {"uvcan", "virtual", "udp_multicast"}
+
+
+def check_bus_budget(interface: str | None, channel: str | None, rate_hz: float, bitrate: int | None = None,
+                     data_bitrate: int | None = None, fd: bool = False, force: bool = False) -> dict | None:
+    """Refuse a rate the physical bus cannot carry (``edcal bus-budget``), unless forced.
+
+    The bit timing comes from the arguments, or for SocketCAN from the kernel's link settings
+    (``ip -details link``). Returns the budget's summary, or None for a virtual bus.
+    """
+    from drivers.bus_budget import BitTiming, CycleConfig, check_cycle_fits, plan_cycle
+    from dualv.errors import UserError
+
+    if interface in VIRTUAL_INTERFACES:
+        return None
+    if bitrate is None and interface == "socketcan" and channel:
+        from rt_controller.host_check import SystemReader, can_interfaces
+
+        for link in can_interfaces(SystemReader()):
+            if link.name == channel:
+                if link.kind in ("vcan", "vxcan"):
+                    return None  # a virtual SocketCAN interface has no bit timing either
+                bitrate = link.bitrate or None
+                data_bitrate = data_bitrate or link.data_bitrate or None
+                fd = fd or bool(link.fd)
+    if bitrate is None:
+        if force:
+            return {"checked": False, "reason": "no bit rate known; --force given"}
+        raise UserError(
+            f"cannot check that {interface}/{channel} carries {rate_hz:g} Hz: its bit rate is unknown. "
+            "Give --bitrate (and --data-bitrate/--fd for CAN FD), or --force to run unchecked"
+        )
+    budget = plan_cycle(CycleConfig(rate_hz=rate_hz, timing=BitTiming(bitrate=int(bitrate), data_bitrate=int(data_bitrate) if data_bitrate else None),
+                                    fd=bool(fd), brs=bool(fd and data_bitrate)))
+    check_cycle_fits(budget, force=force)
+    return {"checked": True, "fits": budget.fits, "max_rate_hz": budget.max_rate_hz, "cycle_time_us": budget.cycle_time_s * 1e6,
+            "bitrate": bitrate, "data_bitrate": data_bitrate, "fd": fd, "forced": force and not budget.fits}
+
+
 def _default_bus_kwargs(interface: str, realtime: bool) -> dict:
     # On the user-space bus, spin before sleeping in recv: a wake-up costs 10-76 us here,
     # the whole period is 100 us.
@@ -46,6 +86,7 @@ def run_over_bus(
     stop_holder: list | None = None,
     sync_watchdog_ms: float | None = None,
     discover_timeout_s: float = 10.0,
+    budget: dict | None = None,
 ) -> dict:
     """Run one scenario over the bus. ``telemetry`` (optional) has ``records`` (the ring the
     loop writes into) and ``commit(cycle, row)``; ``stop_holder`` receives the lifecycle so a
@@ -94,6 +135,7 @@ def run_over_bus(
         "errors": report.errors,
         "drives_disabled": report.deactivated,
         "sync_watchdog_periods": periods,
+        "bus_budget": budget,
         "total_wall_s": wall,
         "pid": os.getpid(),
     }

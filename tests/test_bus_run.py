@@ -138,3 +138,20 @@ def test_no_drives_on_the_bus_is_a_clear_error(uvcan_channel, tmp_path):
     assert out.returncode == 1
     assert "NodesMissing" in result["stop_reason"] and "sent no heartbeat within 1.0 s" in result["stop_reason"]
     assert result["cycles"] == 0
+
+
+def test_a_rate_the_physical_bus_cannot_carry_is_refused_before_anything_moves():
+    from dualv.errors import UserError
+    from edcal.bus_run import check_bus_budget
+
+    with pytest.raises(UserError, match=r"cannot carry 10000 Hz(.|\n)*one cycle takes 1055\.0 us(.|\n)*at most 948 Hz"):
+        check_bus_budget("socketcan", "can0", 10000.0, bitrate=1_000_000)
+    assert check_bus_budget("socketcan", "can0", 500.0, bitrate=1_000_000)["fits"] is True
+    forced = check_bus_budget("socketcan", "can0", 10000.0, bitrate=1_000_000, force=True)
+    assert forced["forced"] is True and forced["max_rate_hz"] == pytest.approx(947.9, abs=0.1)
+    with pytest.raises(UserError, match="bit rate is unknown"):
+        check_bus_budget("pcan", "PCAN_USBBUS1", 1000.0)
+    assert check_bus_budget("uvcan", "vcan0", 10000.0) is None  # no wire, no budget
+    out = subprocess.run([sys.executable, "-m", "edcal", "run", "--interface", "socketcan", "--channel", "can0", "--bitrate", "1000000", "--no-telemetry"],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert out.returncode == 2 and "cannot carry 10000 Hz" in out.stderr

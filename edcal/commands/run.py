@@ -27,8 +27,13 @@ def register(sub) -> None:
             "user-space bus of `edcal emulate`, socketcan/can0 for a real bus)."
         ),
     )
-    p.add_argument("--interface", required=True, help="python-can interface (uvcan, socketcan, ...)")
-    p.add_argument("--channel", required=True, help="python-can channel (e.g. vcan0, can0)")
+    p.add_argument("--interface", help="python-can interface (uvcan, socketcan, ...); default: python-can's configuration (~/.canrc, CAN_INTERFACE)")
+    p.add_argument("--channel", help="python-can channel (e.g. vcan0, can0); default: python-can's configuration (CAN_CHANNEL)")
+    bus = p.add_argument_group("physical bus")
+    bus.add_argument("--bitrate", type=int, metavar="BPS", help="nominal bit rate (passed to python-can; for SocketCAN read from the link if omitted)")
+    bus.add_argument("--data-bitrate", type=int, metavar="BPS", help="CAN FD data-phase bit rate (bit-rate switching)")
+    bus.add_argument("--fd", action="store_true", help="CAN FD frames")
+    bus.add_argument("--force", action="store_true", help="run even if the bus budget says the rate does not fit (overruns will be counted)")
     p.add_argument("--controller", choices=CONTROLLERS, default="edcal", help="control law (default: edcal)")
     p.add_argument("--scenario", choices=("nominal", "payload"), default="nominal", help="what the robot carries (reported lumped values)")
     p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="seconds of trajectory (default: 20; with --torque-off: until Ctrl-C)")
@@ -56,6 +61,18 @@ def register(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--progress-lines", action="store_true", help="print progress as 'progress DONE TOTAL' lines on stdout (for a supervising program)")
     p.set_defaults(func=run)
+
+
+def bus_kwargs(args) -> dict:
+    """The physical-bus options, for python-can, as given."""
+    out = {}
+    if args.bitrate:
+        out["bitrate"] = args.bitrate
+    if args.data_bitrate:
+        out["data_bitrate"] = args.data_bitrate
+    if args.fd:
+        out["fd"] = True
+    return out
 
 
 class _Telemetry:
@@ -100,6 +117,9 @@ def run(args: argparse.Namespace) -> int:
         "description": probe.desc.name,
         "mode": "lockstep" if args.lockstep else "realtime",
     }
+    from edcal.bus_run import check_bus_budget
+
+    budget = check_bus_budget(args.interface, args.channel, probe.config.rate_hz, args.bitrate, args.data_bitrate, args.fd, args.force)
     publisher = start_telemetry(args, meta)
     telemetry = _Telemetry(publisher) if publisher is not None else None
     quiet = args.quiet or args.json == "-"
@@ -122,6 +142,8 @@ def run(args: argparse.Namespace) -> int:
         telemetry=telemetry,
         sync_watchdog_ms=args.sync_watchdog_ms,
         discover_timeout_s=args.discover_timeout,
+        bus_kwargs=bus_kwargs(args),
+        budget=budget,
     )
     try:
         if args.progress_lines:
@@ -207,7 +229,7 @@ def run_torque_off(args) -> int:
 
     try:
         result = commission(args.interface, args.channel, args.robot, rate, args.duration, telemetry=telemetry, report=report,
-                            cpu=args.cpu, discover_timeout_s=args.discover_timeout)
+                            cpu=args.cpu, discover_timeout_s=args.discover_timeout, bus_kwargs=bus_kwargs(args))
     finally:
         if publisher is not None:
             stats = publisher.close()
