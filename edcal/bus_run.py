@@ -39,7 +39,7 @@ def check_bus_budget(interface: str | None, channel: str | None, rate_hz: float,
         from rt_controller.host_check import SystemReader, can_interfaces
 
         for link in can_interfaces(SystemReader()):
-            if link.name == channel:
+            if link.name == split_channels(channel)[0]:
                 if link.kind in ("vcan", "vxcan"):
                     return None  # a virtual SocketCAN interface has no bit timing either
                 bitrate = link.bitrate or None
@@ -52,11 +52,42 @@ def check_bus_budget(interface: str | None, channel: str | None, rate_hz: float,
             f"cannot check that {interface}/{channel} carries {rate_hz:g} Hz: its bit rate is unknown. "
             "Give --bitrate (and --data-bitrate/--fd for CAN FD), or --force to run unchecked"
         )
+    n_buses = len(split_channels(channel))
     budget = plan_cycle(CycleConfig(rate_hz=rate_hz, timing=BitTiming(bitrate=int(bitrate), data_bitrate=int(data_bitrate) if data_bitrate else None),
-                                    fd=bool(fd), brs=bool(fd and data_bitrate)))
+                                    fd=bool(fd), brs=bool(fd and data_bitrate), n_buses=n_buses))
     check_cycle_fits(budget, force=force)
     return {"checked": True, "fits": budget.fits, "max_rate_hz": budget.max_rate_hz, "cycle_time_us": budget.cycle_time_s * 1e6,
             "bitrate": bitrate, "data_bitrate": data_bitrate, "fd": fd, "forced": force and not budget.fits}
+
+
+def split_channels(channel: str | None) -> list:
+    """``can0`` -> [can0]; ``can0,can1`` -> one bus per drive group; None -> python-can's
+    configured channel."""
+    if channel is None:
+        return [None]
+    parts = [c.strip() for c in str(channel).split(",")]
+    if not all(parts) or len(parts) > 4:
+        from dualv.errors import UserError
+
+        raise UserError(f"--channel {channel!r}: one channel, or up to four comma-separated channels (one per drive group)")
+    return parts
+
+
+def parse_groups(text: str | None, n_buses: int) -> list | None:
+    """``1,2/3,4`` -> [(1, 2), (3, 4)] (node ids per bus, in the order of the channels)."""
+    if text is None:
+        return None
+    from dualv.errors import UserError
+
+    try:
+        groups = [tuple(int(x) for x in g.split(",")) for g in text.split("/")]
+    except ValueError:
+        raise UserError(f"--groups {text!r}: node ids per bus, e.g. 1,2/3,4") from None
+    if len(groups) != n_buses:
+        raise UserError(f"--groups {text!r}: {len(groups)} groups for {n_buses} channel(s)")
+    if sorted(n for g in groups for n in g) != [1, 2, 3, 4]:
+        raise UserError(f"--groups {text!r}: every drive 1..4 exactly once")
+    return groups
 
 
 def _default_bus_kwargs(interface: str, realtime: bool) -> dict:
@@ -87,6 +118,7 @@ def run_over_bus(
     sync_watchdog_ms: float | None = None,
     discover_timeout_s: float = 10.0,
     budget: dict | None = None,
+    groups: list | None = None,
 ) -> dict:
     """Run one scenario over the bus. ``telemetry`` (optional) has ``records`` (the ring the
     loop writes into) and ``commit(cycle, row)``; ``stop_holder`` receives the lifecycle so a
@@ -98,9 +130,12 @@ def run_over_bus(
     opts.realtime = not lockstep
     kwargs = _default_bus_kwargs(interface, opts.realtime)
     kwargs.update(bus_kwargs or {})
-    bus = open_bus(interface, channel, **kwargs)
+    channels = split_channels(channel)
+    buses = [open_bus(interface, c, **kwargs) for c in channels]
+    bus = buses if len(buses) > 1 else buses[0]
     periods = 10 if sync_watchdog_ms is None else max(1, int(round(sync_watchdog_ms * 1e-3 * run.config.rate_hz)))
-    hw = CanHardware(bus, JointScaling.from_description(run.desc), run.config.rate_hz, lockstep=lockstep, sync_watchdog_periods=periods, discover_timeout_s=discover_timeout_s)
+    hw = CanHardware(bus, JointScaling.from_description(run.desc), run.config.rate_hz, lockstep=lockstep, sync_watchdog_periods=periods,
+                     discover_timeout_s=discover_timeout_s, groups=groups)
     n_total = run.trajectory.n_samples
     every = max(1, int(run.config.rate_hz // 2)) if opts.realtime else 500
     commit = telemetry.commit if telemetry is not None else None
@@ -123,7 +158,8 @@ def run_over_bus(
         if rt is not None:
             leave_realtime(rt)
         hw.close()
-        bus.shutdown()
+        for b in buses:
+            b.shutdown()
     wall = time.perf_counter() - t0
     extra = {
         "mode": "realtime" if opts.realtime else "lockstep",
@@ -143,7 +179,7 @@ def run_over_bus(
         timing = life.loop.stats.summary(run.config.rate_hz, report.track_wall_s)
         extra.update(timing)
         extra["rt_setup"] = rt.to_dict() if rt is not None else {}
-        extra["master_counters"] = hw.master.counters.to_dict()
+        extra["master_counters"] = hw.counters()
     tracked = report.phases.get("track", 0)
     result = result_record(run, tracked, report.track_wall_s, report.stop_reason, extra)
     if opts.realtime:

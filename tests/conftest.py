@@ -78,3 +78,27 @@ def can_transport(request: pytest.FixtureRequest) -> tuple[str, str]:
             pytest.skip(NO_VCAN_REASON)
         return ("socketcan", "vcan0")
     return ("uvcan", request.getfixturevalue("uvcan_channel"))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def numba_kernels_compiled():
+    """Compile (or load) the numba kernels once, in this process, before any test starts an
+    emulator or a controller process: from a fresh cache, compiling takes seconds, and two
+    processes that compile concurrently at start-up could miss each other's deadlines."""
+    import numpy as np
+
+    from dualv.description import load_description
+    from edcal.runs import prepare_run
+    from plant_emulator.plant import warm_up
+    from rt_controller.hardware.base import JointScaling
+    from rt_controller.realtime import warm_up_loop_kernels
+
+    desc = load_description()
+    warm_up(desc)
+    for kind in ("pd", "dcal", "edcal"):
+        prepare_run(kind, "nominal", 0.01, keep_records=False).controller.warm_up()
+    warm_up_loop_kernels()
+    scaling = JointScaling.from_description(desc)
+    scaling.to_wire(np.zeros(4), np.zeros(4, dtype=np.int64))
+    scaling.to_joint(np.zeros(4, dtype=np.int64), np.zeros(4, dtype=np.int64), np.zeros(4), np.zeros(4))
+    yield

@@ -171,6 +171,7 @@ class Cia402Master:
         # standard calls. Frames that are not this cycle's feedback still go through
         # _dispatch as can.Message objects.
         self._raw = all(hasattr(bus, a) for a in ("recv_raw", "send_raw", "send_many"))
+        self._deadline = 0.0
         self._rpdo_msgs = [
             can.Message(arbitration_id=cob.rpdo(self.setup.command_rpdo, nid),
                         data=bytes(self._command.size), is_extended_id=False)
@@ -564,110 +565,84 @@ class Cia402Master:
         Fills :attr:`position_counts` and :attr:`velocity_counts_per_s`. Raises
         :class:`FeedbackTimeout` if a TPDO is missing at the deadline,
         :class:`DriveFault` / :class:`NmtStateChanged` / :class:`HeartbeatLost` when a
-        drive reports one.
+        drive reports one. With several buses, call :meth:`send_sync` on every master
+        first and then :meth:`collect` on each, so the drives of all buses sample together.
         """
-        if self._raw:
-            return self._read_raw()
-        # drain what arrived before this SYNC (late feedback of an earlier one: see _read_raw)
-        msg = self._recv(0.0)
-        while msg is not None:
-            cob_id = msg.arbitration_id
-            if (cob_id < 0x800 and self._kind[cob_id] == _FEEDBACK and not msg.is_remote_frame
-                    and not msg.is_extended_id and not msg.is_error_frame):
-                if len(msg.data) != self._feedback.size:
-                    self.counters.wrong_length += 1
-                else:
-                    self.counters.stale_feedback += 1
-            else:
-                self._dispatch(msg)
-            msg = self._recv(0.0)
-        self._send(self._sync_msg)
-        self.sync_count += 1
-        clock = self.clock
-        deadline = clock() + self.feedback_timeout_s
-        missing = self._all_mask
-        kind_of, node_of = self._kind, self._node
-        unpack = self._feedback.unpack_from
-        size = self._feedback.size
-        pos, vel = self.position_counts, self.velocity_counts_per_s
-        recv = self.bus.recv
-        while missing:
-            remaining = deadline - clock()
-            if remaining <= 0:
-                raise FeedbackTimeout([self.node_ids[i] for i in range(len(self.node_ids)) if missing >> i & 1],
-                                      self.sync_count, self.feedback_timeout_s)
-            try:
-                msg = recv(remaining)
-            except can.CanError as exc:
-                raise BusError(f"cannot receive from the CAN bus: {exc}") from exc
-            if msg is None:
-                continue
-            cob_id = msg.arbitration_id
-            if cob_id < 0x800 and kind_of[cob_id] == _FEEDBACK and not msg.is_remote_frame \
-                    and not msg.is_extended_id and not msg.is_error_frame:
-                data = msg.data
-                i = node_of[cob_id]
-                bit = 1 << i
-                if len(data) != size:
-                    self.counters.wrong_length += 1
-                elif missing & bit:
-                    pos[i], vel[i] = unpack(data)
-                    missing &= ~bit
-                else:
-                    self.counters.stale_feedback += 1
-            else:
-                self._dispatch(msg)
-                if self._pending_error is not None:
-                    self._raise_pending()
-        if self._heartbeat_watch and clock() - self._oldest_heartbeat > self.heartbeat_timeout_s:
-            self._check_heartbeats()
-        if self._pending_error is not None:
-            self._raise_pending()
+        self.send_sync()
+        self.collect()
 
-    def _read_raw(self) -> None:
-        """:meth:`read` over a bus's raw fast path (same behaviour, no can.Message for the
-        feedback frames)."""
-        bus = self.bus
-        recv_raw = bus.recv_raw
-        kind_of, node_of = self._kind, self._node
-        # Whatever is queued now arrived before this SYNC: feedback among it is late (of an
-        # earlier SYNC) and must not pass for this one's, or the loop would run a period
-        # behind from then on. Drain it (other frames are handled as usual).
+    def send_sync(self) -> None:
+        """Start a cycle: drain what arrived before it, send SYNC, arm the feedback deadline.
+
+        Whatever is queued before the SYNC leaves arrived before it: feedback among it is
+        late (of an earlier SYNC) and must not pass for this one's, or the loop would run a
+        period behind from then on. It is counted as stale; other frames are handled."""
+        kind_of = self._kind
+        size = self._feedback.size
+        counters = self.counters
         try:
-            frame = recv_raw(0.0)
-            while frame is not None:
-                cob_id, flags, data = frame
-                if flags == 0 and cob_id < 0x800 and kind_of[cob_id] == _FEEDBACK:
-                    if len(data) != self._feedback.size:
-                        self.counters.wrong_length += 1
-                    else:
-                        self.counters.stale_feedback += 1
-                else:
-                    self._dispatch(_raw_to_message(cob_id, flags, data))
+            if self._raw:
+                recv_raw = self.bus.recv_raw
                 frame = recv_raw(0.0)
-            bus.send_raw(cob.SYNC, b"")
+                while frame is not None:
+                    cob_id, flags, data = frame
+                    if flags == 0 and cob_id < 0x800 and kind_of[cob_id] == _FEEDBACK:
+                        if len(data) != size:
+                            counters.wrong_length += 1
+                        else:
+                            counters.stale_feedback += 1
+                    else:
+                        self._dispatch(_raw_to_message(cob_id, flags, data))
+                    frame = recv_raw(0.0)
+                self.bus.send_raw(cob.SYNC, b"")
+            else:
+                msg = self._recv(0.0)
+                while msg is not None:
+                    cob_id = msg.arbitration_id
+                    if (cob_id < 0x800 and kind_of[cob_id] == _FEEDBACK and not msg.is_remote_frame
+                            and not msg.is_extended_id and not msg.is_error_frame):
+                        if len(msg.data) != size:
+                            counters.wrong_length += 1
+                        else:
+                            counters.stale_feedback += 1
+                    else:
+                        self._dispatch(msg)
+                    msg = self._recv(0.0)
+                self._send(self._sync_msg)
         except can.CanError as exc:
             raise BusError(f"CAN bus failure: {exc}") from exc
         self.sync_count += 1
+        self._deadline = self.clock() + self.feedback_timeout_s
+
+    def collect(self) -> None:
+        """Wait (until the deadline :meth:`send_sync` armed) for this SYNC's feedback."""
         clock = self.clock
-        deadline = clock() + self.feedback_timeout_s
+        deadline = self._deadline
         missing = self._all_mask
+        kind_of, node_of = self._kind, self._node
         unpack = self._feedback.unpack_from
         size = self._feedback.size
         pos, vel = self.position_counts, self.velocity_counts_per_s
+        raw = self._raw
+        recv = self.bus.recv_raw if raw else self.bus.recv
         while missing:
             remaining = deadline - clock()
             if remaining <= 0:
                 raise FeedbackTimeout([self.node_ids[i] for i in range(len(self.node_ids)) if missing >> i & 1],
                                       self.sync_count, self.feedback_timeout_s)
             try:
-                frame = recv_raw(remaining)
+                got = recv(remaining)
             except can.CanError as exc:
                 raise BusError(f"cannot receive from the CAN bus: {exc}") from exc
-            if frame is None:
+            if got is None:
                 continue
-            cob_id, flags, data = frame
-            if flags == 0 and cob_id < 0x800 and kind_of[cob_id] == _FEEDBACK:
+            if raw:
+                cob_id, flags, data = got
+                plain = flags == 0
+            else:
+                cob_id, data = got.arbitration_id, got.data
+                plain = not (got.is_remote_frame or got.is_extended_id or got.is_error_frame)
+            if plain and cob_id < 0x800 and kind_of[cob_id] == _FEEDBACK:
                 i = node_of[cob_id]
                 bit = 1 << i
                 if len(data) != size:
@@ -678,7 +653,7 @@ class Cia402Master:
                 else:
                     self.counters.stale_feedback += 1
             else:
-                self._dispatch(_raw_to_message(cob_id, flags, data))
+                self._dispatch(_raw_to_message(cob_id, flags, data) if raw else got)
                 if self._pending_error is not None:
                     self._raise_pending()
         if self._heartbeat_watch and clock() - self._oldest_heartbeat > self.heartbeat_timeout_s:

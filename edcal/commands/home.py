@@ -61,7 +61,7 @@ def read_counts(interface: str, channel: str, desc, samples: int) -> np.ndarray:
         rows = []
         for _ in range(max(1, samples)):
             hw.read()
-            rows.append(hw.master.position_counts.copy())
+            rows.append(hw.counts())
     finally:
         hw.deactivate()
         hw.close()

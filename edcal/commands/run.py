@@ -28,7 +28,9 @@ def register(sub) -> None:
         ),
     )
     p.add_argument("--interface", help="python-can interface (uvcan, socketcan, ...); default: python-can's configuration (~/.canrc, CAN_INTERFACE)")
-    p.add_argument("--channel", help="python-can channel (e.g. vcan0, can0); default: python-can's configuration (CAN_CHANNEL)")
+    p.add_argument("--channel", help="python-can channel (e.g. vcan0, can0), or up to four comma-separated channels, one per drive group "
+                                     "(e.g. can0,can1); default: python-can's configuration (CAN_CHANNEL)")
+    p.add_argument("--groups", metavar="N,N/N,N", help="node ids on each channel, in the order of --channel (default: the drives split evenly in order, e.g. 1,2/3,4)")
     bus = p.add_argument_group("physical bus")
     bus.add_argument("--bitrate", type=int, metavar="BPS", help="nominal bit rate (passed to python-can; for SocketCAN read from the link if omitted)")
     bus.add_argument("--data-bitrate", type=int, metavar="BPS", help="CAN FD data-phase bit rate (bit-rate switching)")
@@ -117,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         "description": probe.desc.name,
         "mode": "lockstep" if args.lockstep else "realtime",
     }
-    from edcal.bus_run import check_bus_budget
+    from edcal.bus_run import check_bus_budget, parse_groups, split_channels
 
     budget = check_bus_budget(args.interface, args.channel, probe.config.rate_hz, args.bitrate, args.data_bitrate, args.fd, args.force)
     publisher = start_telemetry(args, meta)
@@ -144,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
         discover_timeout_s=args.discover_timeout,
         bus_kwargs=bus_kwargs(args),
         budget=budget,
+        groups=parse_groups(args.groups, len(split_channels(args.channel))),
     )
     try:
         if args.progress_lines:

@@ -1,4 +1,4 @@
-"""Four CiA 402 drives on a python-can bus as a hardware interface.
+"""Four CiA 402 drives on one to four python-can buses as a hardware interface.
 
 Life cycle (ros2_control's): ``configure`` finds the drives (boot-up/heartbeat), checks they
 are CiA 402 servo drives, writes the cycle period, the heartbeat, mode 10 and the PDO mapping
@@ -7,6 +7,10 @@ with zero torque; ``deactivate`` commands zero torque and disables them. The cyc
 is the driver's lean path: ``read`` sends SYNC and collects the four TPDO2, ``write`` sends the
 four RPDO1. Units go through :class:`~rt_controller.hardware.base.JointScaling`, the same
 conversions as the in-process simulation.
+
+With several buses (a channel per drive group) there is one driver per bus: each cycle sends
+the SYNC on every bus first, then collects every bus's feedback, so all drives sample at
+(nearly) the same instant; joint j is node ``node_ids[j]`` wherever it is.
 """
 
 from __future__ import annotations
@@ -32,9 +36,23 @@ class CanHardware(HardwareInterface):
         heartbeat_ms: int = 100,
         sync_watchdog_periods: int = 10,
         torque_off: bool = False,
+        groups=None,
     ):
-        """``torque_off``: commissioning; the drives are configured and started but never
-        enabled, and no command frame (RPDO) is ever sent: only SYNC, to read the encoders."""
+        """``bus``: one python-can bus, or a list of them with ``groups`` (the node ids on
+        each, default: the joints split evenly in order). ``torque_off``: commissioning; the
+        drives are configured and started but never enabled, and no command frame (RPDO) is
+        ever sent: only SYNC, to read the encoders."""
+        buses = list(bus) if isinstance(bus, (list, tuple)) else [bus]
+        node_ids = tuple(node_ids)
+        if groups is None:
+            from drivers.bus_budget import split_nodes
+
+            groups = split_nodes(node_ids, len(buses)) if len(buses) > 1 else [node_ids]
+        groups = [tuple(g) for g in groups]
+        if len(groups) != len(buses):
+            raise ValueError(f"{len(buses)} buses but {len(groups)} drive groups")
+        if sorted(n for g in groups for n in g) != sorted(node_ids):
+            raise ValueError(f"the drive groups {groups} must hold each of the nodes {list(node_ids)} once")
         period_us = int(round(1e6 / rate_hz))
         # The drives fault without a SYNC for this many nominal periods (their protection
         # against a dead controller); 10 periods = 1 ms at 10 kHz, as a drive ships.
@@ -45,7 +63,15 @@ class CanHardware(HardwareInterface):
             # deadline of about a period with enter_cyclic() once the drives are enabled.
             feedback_timeout_s = 1.0 if lockstep else 0.5
         self.slow_feedback_timeout_s = feedback_timeout_s
-        self.master = Cia402Master(bus, node_ids, setup=self.setup, feedback_timeout_s=feedback_timeout_s)
+        self.masters = [Cia402Master(b, g, setup=self.setup, feedback_timeout_s=feedback_timeout_s) for b, g in zip(buses, groups)]
+        self.master = self.masters[0]
+        self.groups = groups
+        # joint j <- (master, index in that master's arrays)
+        where = {n: (gi, i) for gi, g in enumerate(groups) for i, n in enumerate(g)}
+        self._joint_src = [where[n] for n in node_ids]
+        self._single = len(self.masters) == 1 and groups[0] == node_ids
+        self.position_counts = np.zeros(len(node_ids), dtype=np.int64)
+        self.velocity_counts_per_s = np.zeros(len(node_ids), dtype=np.int64)
         self.scaling = scaling
         self.discover_timeout_s = discover_timeout_s
         self.q = np.zeros(len(node_ids))
@@ -58,43 +84,43 @@ class CanHardware(HardwareInterface):
 
     # -- life cycle ---------------------------------------------------------------------
     def configure(self) -> None:
-        self.discovered = self.master.discover(self.discover_timeout_s)
-        self.master.configure()
-        self.master.start()
+        self.discovered = {}
+        for m in self.masters:
+            self.discovered.update(m.discover(self.discover_timeout_s))
+        for m in self.masters:
+            m.configure()
+        for m in self.masters:
+            m.start()
 
     def activate(self) -> None:
         if self.torque_off:
             return  # commissioning: never enable
-        m = self.master
-        m.refresh_statuswords()
         from drivers.cia402.statemachine import State, decode_state
 
-        if any(decode_state(int(s)) in (State.FAULT, State.FAULT_REACTION_ACTIVE) for s in m.statusword):
-            m.fault_reset()
-        m.enable()
+        for m in self.masters:
+            m.refresh_statuswords()
+            if any(decode_state(int(s)) in (State.FAULT, State.FAULT_REACTION_ACTIVE) for s in m.statusword):
+                m.fault_reset()
+        for m in self.masters:
+            m.enable()
         self.active = True
 
     def deactivate(self) -> None:
         """Zero torque, then disable; best effort on a failing bus (the drives' own watchdogs
         fault them if the bus is gone)."""
         self.active = False
-        m = self.master
-        if self.torque_off:
+        for m in self.masters:
+            if not self.torque_off:
+                try:
+                    m.torque_unm[:] = 0
+                    m.write()
+                    m.disable()
+                except DriveError:
+                    pass
             try:
                 m.stop()
             except DriveError:
                 pass
-            return
-        try:
-            self.torque_unm[:] = 0
-            m.write(self.torque_unm)
-            m.disable()
-        except DriveError:
-            pass
-        try:
-            m.stop()
-        except DriveError:
-            pass
 
     # -- cyclic ---------------------------------------------------------------------------
     def trigger(self) -> None:
@@ -102,16 +128,43 @@ class CanHardware(HardwareInterface):
         pass
 
     def read(self):
-        m = self.master
-        m.read()
-        self.scaling.to_joint(m.position_counts, m.velocity_counts_per_s, self.q, self.q_dot)
+        if self._single:
+            m = self.master
+            m.read()
+            self.scaling.to_joint(m.position_counts, m.velocity_counts_per_s, self.q, self.q_dot)
+            return self.q, self.q_dot
+        for m in self.masters:
+            m.send_sync()
+        try:
+            for m in self.masters:
+                m.collect()
+        finally:
+            self._gather()
+        self.scaling.to_joint(self.position_counts, self.velocity_counts_per_s, self.q, self.q_dot)
         return self.q, self.q_dot
+
+    def _gather(self) -> None:
+        pos, vel, masters = self.position_counts, self.velocity_counts_per_s, self.masters
+        for j, (g, i) in enumerate(self._joint_src):
+            pos[j] = masters[g].position_counts[i]
+            vel[j] = masters[g].velocity_counts_per_s[i]
+
+    def counts(self) -> np.ndarray:
+        """The last encoder positions [counts], in joint order."""
+        if self._single:
+            return self.master.position_counts.copy()
+        self._gather()
+        return self.position_counts.copy()
 
     def held(self):
         """The last feedback received (after a FeedbackTimeout: the joints that answered are
         fresh, the others keep their previous values)."""
-        m = self.master
-        self.scaling.to_joint(m.position_counts, m.velocity_counts_per_s, self.q, self.q_dot)
+        if self._single:
+            m = self.master
+            self.scaling.to_joint(m.position_counts, m.velocity_counts_per_s, self.q, self.q_dot)
+        else:
+            self._gather()
+            self.scaling.to_joint(self.position_counts, self.velocity_counts_per_s, self.q, self.q_dot)
         return self.q, self.q_dot
 
     def warm_up(self) -> None:
@@ -120,14 +173,31 @@ class CanHardware(HardwareInterface):
 
     def enter_cyclic(self, feedback_timeout_s: float) -> None:
         """Switch to the cyclic deadline (after the slow configuration and enable steps)."""
-        self.master.feedback_timeout_s = feedback_timeout_s
+        for m in self.masters:
+            m.feedback_timeout_s = feedback_timeout_s
 
     def write(self, torque_nm) -> None:
         if self.torque_off:
             return  # commissioning: no RPDO, ever
         self.scaling.to_wire(torque_nm, self.torque_unm)
-        self.master.write(self.torque_unm)
+        if self._single:
+            self.master.write(self.torque_unm)
+        else:
+            tq = self.torque_unm
+            for j, (g, i) in enumerate(self._joint_src):
+                self.masters[g].torque_unm[i] = tq[j]
+            for m in self.masters:
+                m.write()
         self.command_frames_sent += len(self.torque_unm)
 
+    def counters(self) -> dict:
+        """The drivers' counters, summed over the buses."""
+        total: dict = {}
+        for m in self.masters:
+            for k, v in m.counters.to_dict().items():
+                total[k] = total.get(k, 0) + v
+        return total
+
     def close(self) -> None:
-        self.master.close()
+        for m in self.masters:
+            m.close()
