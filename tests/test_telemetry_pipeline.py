@@ -47,8 +47,8 @@ def endpoint(tmp_path: Path) -> str:
     return f"unixsock-stream/{tmp_path / 'z.sock'}"
 
 
-def start_bridge(endpoint: str, robot: str, rrd: Path, duration_s: float = 60.0):
-    bridge = TelemetryBridge(BridgeEndpoints(connect=(endpoint,)), robot=robot, rrd=rrd)
+def start_bridge(endpoint: str, robot: str, rrd: Path, duration_s: float = 60.0, defer: bool = False):
+    bridge = TelemetryBridge(BridgeEndpoints(connect=(endpoint,)), robot=robot, rrd=rrd, defer=defer)
     out: dict = {}
     ready = threading.Event()
 
@@ -93,11 +93,12 @@ def per_entity_cycles(path: Path) -> dict[str, np.ndarray]:
 
 
 # ------------------------------------------------------------------------------ end to end
-def test_short_run_is_recorded_with_exactly_one_row_per_cycle(endpoint, tmp_path):
+@pytest.mark.parametrize("defer", [False, True], ids=["streaming", "deferred"])
+def test_short_run_is_recorded_with_exactly_one_row_per_cycle(endpoint, tmp_path, defer):
     n = 3000
     recs = synthetic_records(n, first=500)
     rrd = tmp_path / "run.rrd"
-    bridge, th, out = start_bridge(endpoint, "t_e2e", rrd)
+    bridge, th, out = start_bridge(endpoint, "t_e2e", rrd, defer=defer)
     pub = TelemetryPublisher.start({"listen": [endpoint], "hold_until_subscriber_s": 20.0}, robot="t_e2e", meta=META)
     try:
         assert pub.publisher_status() == "ready"

@@ -192,6 +192,8 @@ class TelemetryBridge:
         end_grace_s: float = 2.0,
         queue_batches: int = 4096,
         show_torque_input: bool = True,
+        defer: bool = False,
+        defer_max_rows: int = 2_000_000,
     ):
         if rrd is None and viewer_url is None and serve is None:
             raise ValueError("TelemetryBridge needs rrd, viewer_url or serve")
@@ -208,6 +210,10 @@ class TelemetryBridge:
         self.end_grace_s = end_grace_s
         self.queue_batches = queue_batches
         self.show_torque_input = show_torque_input
+        # defer: keep the rows in memory and write the recording when the run ends (or every
+        # defer_max_rows rows), so the bridge takes almost no CPU while the loop runs.
+        self.defer = defer
+        self.defer_max_rows = defer_max_rows
         self.loss = LossAccounting()
         self.meta: dict | None = None
         self._latest_meta: dict | None = None  # written by the zenoh callback thread
@@ -328,6 +334,8 @@ class TelemetryBridge:
         if not self._pending_rows:
             return
         if not force:
+            if self.defer and self._pending_rows < self.defer_max_rows:
+                return
             due = self._pending_rows >= self.block_rows or (now - self._pending_since) >= self.block_interval_s
             if not due:
                 return

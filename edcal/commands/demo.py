@@ -106,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
         children.append(emu)
         rec = None
         if rrd is not None:
-            rec_argv = edcal_argv("record", "--rrd", str(rrd), "--force", "--robot", robot_name, "--endpoint", endpoint, "--json")
+            # the recorder writes when the run ends: both CPUs belong to the loop and the emulator meanwhile
+            rec_argv = edcal_argv("record", "--rrd", str(rrd), "--force", "--defer", "--nice", "19", "--robot", robot_name, "--endpoint", endpoint, "--json")
             rec = Child("recorder", rec_argv, stdout=open(work / "recorder.json", "w"), stderr=logs["recorder"])
             children.append(rec)
         ctl = Child("controller", run_argv, stdout=subprocess.PIPE, stderr=logs["controller"])

@@ -35,6 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--rrd", required=True, metavar="PATH", help="recording file to write (.rrd)")
     p.add_argument("--force", action="store_true", help="overwrite PATH if it exists")
+    p.add_argument("--defer", action="store_true",
+                   help="keep the rows in memory and write the file when the run ends: almost no CPU during the run "
+                        "(for a machine whose cores the control loop and the emulator keep busy)")
     add_attach_arguments(p)
     p.set_defaults(func=run)
 
@@ -69,7 +72,7 @@ def exit_status(result: BridgeResult) -> int:
 def run(args: argparse.Namespace) -> int:
     path = check_output_path(Path(args.rrd), args.force)
     endpoints = endpoints_from_args(args)
-    bridge = TelemetryBridge(endpoints, robot=args.robot, rrd=path)
+    bridge = TelemetryBridge(endpoints, robot=args.robot, rrd=path, defer=args.defer)
     result = run_with_sigint(bridge, duration_s=args.duration, progress=progress_printer(not args.json))
     if args.json:
         print(json.dumps({**result.to_dict(), "open_with": f"rerun {path}"}, indent=1))
