@@ -451,3 +451,123 @@ def test_node_report_lists_faults_and_state(h):
     assert rep.cia402_state == "FAULT_REACTION_ACTIVE" and rep.faults[0].emcy_code == 0x1000
     assert rep.to_dict()["faults"][0]["text"] == "test"
     assert rep.mode_display == 10 and rep.boots == 1
+
+
+# --------------------------------------------------------------------------- SYNC in three parts
+
+
+def _remap_tpdo(h: Harness, number: int, entries: tuple[int, ...], ttype: int) -> None:
+    comm, mapping, cob_id = 0x1800 + number - 1, 0x1A00 + number - 1, 0x180 + 0x100 * (number - 1) + NODE
+    assert h.write(comm, 1, 0xC0000000 | cob_id) == 0
+    assert h.write(mapping, 0, 0) == 0
+    for k, m in enumerate(entries, 1):
+        assert h.write(mapping, k, m) == 0
+    assert h.write(mapping, 0, len(entries)) == 0
+    assert h.write(comm, 2, ttype) == 0
+    assert h.write(comm, 1, 0x40000000 | cob_id) == 0
+
+
+POS, VEL, SW, TQ = 0x60640020, 0x606C0020, 0x60410010, 0x20770020
+
+
+@pytest.mark.parametrize("tpdo2, tpdo3, early_ids", [
+    ((POS, VEL), None, {0x282}),  # the default mapping
+    ((VEL, POS), (TQ, SW), {0x282}),  # any order; the torque/statusword one waits
+    ((POS,), (POS, VEL), {0x282, 0x382}),
+    ((POS, SW), (VEL,), {0x382}),  # the statusword is the bookkeeping's
+])
+@pytest.mark.parametrize("ttype", [1, 0, 3])
+def test_sync_sample_sends_the_encoder_tpdos_first_and_the_same_frames(tpdo2, tpdo3, early_ids, ttype):
+    """sync_sample + sync_command + sync_feedback sends what sync_command + sync_feedback
+    sends, the TPDOs mapping only position/velocity first; the node's state is the same."""
+    a, b = Harness(), Harness()
+    for h in (a, b):
+        _remap_tpdo(h, 2, tpdo2, ttype)
+        if tpdo3:
+            _remap_tpdo(h, 3, tpdo3, 1)
+        h.nmt(NmtCommand.START)
+        h.enable()
+        h.take()
+    for k in range(12):
+        pos, vel = 1000 * k // 3, (-1) ** k * 77 * (k // 2)  # repeats, for the acyclic type 0
+        cw = Command.ENABLE_OPERATION if k != 7 else Command.DISABLE_OPERATION  # a statusword change
+        limited = k in (4, 5)
+        for h in (a, b):
+            h.now = k * 1e-4
+            h.rpdo(cw, 1_000 * k)
+        out: list[tuple[int, bytes]] = []
+        b.node.sync_sample(pos, vel, b.now, out)
+        early = list(out)
+        assert {c for c, _ in early} <= early_ids
+        cmd_a = a.sync(pos, vel, 0.5, limited)
+        cmd_b = b.sync(pos, vel, 0.5, limited)
+        assert cmd_a == cmd_b
+        frames_a, frames_b = a.sent, early + b.sent
+        a.sent, b.sent = [], []
+        assert sorted(frames_a) == sorted(frames_b), k
+        assert [f for f in frames_a if f not in early] == frames_b[len(early):]  # the rest in order
+    assert (a.node.tpdos_sent, a.node.statusword, a.node.state) == (b.node.tpdos_sent, b.node.statusword, b.node.state)
+
+
+def test_fast_sample_is_offered_for_the_default_mapping_in_operational_only():
+    changes = []
+    node = DriveNode(NODE, lambda c, d: None, on_sample_plan_change=lambda: changes.append(1))
+    node.boot(0.0)
+    assert node.fast_sample is None  # PRE-OPERATIONAL: no PDOs
+    node.on_nmt(bytes((NmtCommand.START, 0)), 0.0)
+    cob_id, codec, guard = node.fast_sample
+    assert cob_id == 0x280 + NODE and codec.pack(-5, 9) == struct.pack("<ii", -5, 9)
+    assert guard == pytest.approx(0.999 * 550 * CPR / 60)  # from 0x2100:04 and 0x608F
+    node.write(0x2100, 4, 100)
+    assert node.fast_sample[2] == pytest.approx(0.999 * 100 * CPR / 60)
+    seen = len(changes)
+    node.write(0x1801, 2, 3)  # every 3rd SYNC: not the fast case any more
+    assert node.fast_sample is None and len(changes) > seen
+    node.write(0x1801, 2, 1)
+    assert node.fast_sample is not None
+    node.on_nmt(bytes((NmtCommand.STOP, 0)), 0.0)
+    assert node.fast_sample is None
+
+
+def test_a_caller_packing_with_fast_sample_is_counted_by_sync_feedback():
+    a, b = Harness(), Harness()
+    for h in (a, b):
+        h.nmt(NmtCommand.START)
+        h.enable()
+        h.take()
+    cob_id, codec, _ = b.node.fast_sample
+    for k in range(5):
+        a.sync(10 * k, k)
+        b.node.sync_command(b.now)
+        b.node.sync_feedback(10 * k, k, 0.0, False, b.now, sampled=True)
+        (frame,) = a.take(0x280 + NODE)
+        assert codec.pack(10 * k, k) == frame and b.take(0x280 + NODE) == []
+    assert a.node.tpdos_sent == b.node.tpdos_sent
+
+
+def test_sync_sample_saturates_like_the_object_dictionary(h):
+    h.nmt(NmtCommand.START)
+    out: list[tuple[int, bytes]] = []
+    h.node.sync_sample(2**40, -5, h.now, out)
+    h.node.sync_sample(-(2**40), 5, h.now, out)
+    assert out == [(0x280 + NODE, struct.pack("<ii", 2**31 - 1, -5)), (0x280 + NODE, struct.pack("<ii", -(2**31), 5))]
+    h.node.sync_command(h.now)
+    h.node.sync_feedback(-(2**40), 5, 0.0, False, h.now)
+    assert h.read(0x6064) == -(2**31) and h.take(0x280 + NODE) == []
+
+
+def test_at_a_velocity_that_may_trip_overspeed_the_feedback_follows_the_fault(h):
+    """The overspeed EMCY a sampled velocity causes goes out before the TPDO2 that shows it, as
+    when the node is not asked for its early TPDOs."""
+    h.nmt(NmtCommand.START)
+    h.enable()
+    h.take()
+    fast = 560 * CPR // 60
+    out: list[tuple[int, bytes]] = []
+    h.node.sync_sample(7, fast, h.now, out)
+    assert out == []
+    h.node.sync_command(h.now)
+    h.node.sync_feedback(7, fast, 0.0, False, h.now)
+    assert [c for c, _ in h.sent] == [0x80 + NODE, 0x180 + NODE, 0x280 + NODE]
+    assert h.node.faults[-1].emcy_code == 0x8400
+    assert h.node.fast_sample[2] == pytest.approx(0.999 * 550 * CPR / 60)

@@ -1,7 +1,9 @@
 """A bench plant: four independent joint inertias behind the plant interface.
 
 The emulator drives any object with ``sync(target_torque_unm, enabled[, elapsed_s]) ->
-feedback``, ``advance(elapsed_s)`` and ``time_s`` (see :mod:`plant_emulator.emulator`). The
+feedback``, ``advance(elapsed_s)`` and ``time_s`` (see :mod:`plant_emulator.emulator`); like
+the robot plant, this one also offers the two halves of ``sync`` (``sample``, ``apply``), so the
+emulator sends the feedback of a SYNC before its bookkeeping. The
 robot plant (:mod:`plant_emulator.plant`) couples the joints through the Dual-V's rigid-body
 model; this one does not: each joint is a rotor inertia with viscous friction, a peak-torque
 clamp and an encoder. It is what the bus tests and bus benchmarks run against, so their
@@ -64,18 +66,33 @@ class BenchPlant:
 
     def sync(self, target_torque_unm: np.ndarray, enabled: np.ndarray, elapsed_s: float = 0.0) -> BenchFeedback:
         """Integrate one period (``elapsed_s`` 0, lock-step) or ``elapsed_s``, then apply the
-        new torque and sample."""
+        new torque and sample: :meth:`sample` then :meth:`apply`."""
+        self.sample(elapsed_s)
+        self.apply(target_torque_unm, enabled)
+        return self._fb
+
+    def sample(self, elapsed_s: float = 0.0) -> BenchFeedback:
+        """The first half of :meth:`sync`: integrate up to this SYNC under the active torque and
+        latch the encoders (position, velocity). ``torque_actual_nm`` and ``torque_limited``
+        are those of :meth:`apply`: this plant has no torque lag, its torque actual is the
+        command applied at the SYNC."""
         self._integrate(self.cycle_period_s if elapsed_s <= 0.0 else elapsed_s)
         self.syncs += 1
+        fb = self._fb
+        for i in range(len(self.q)):
+            fb.position_counts[i] = rad_to_counts(float(self.q[i]), self.counts_per_rev, 0, 1)
+            fb.velocity_counts_per_s[i] = round(float(self.qd[i]) * self.counts_per_rev / TWO_PI)
+        return fb
+
+    def apply(self, target_torque_unm: np.ndarray, enabled: np.ndarray) -> np.ndarray:
+        """The second half of :meth:`sync`: the new torques, clamped to the peak; returns
+        ``feedback.torque_limited``."""
         wanted = np.where(enabled, target_torque_unm * 1e-6, 0.0)
         self.torque = np.clip(wanted, -self.peak_torque_nm, self.peak_torque_nm)
         fb = self._fb
         fb.torque_limited[:] = np.abs(wanted) > self.peak_torque_nm
         fb.torque_actual_nm[:] = self.torque
-        for i in range(len(self.q)):
-            fb.position_counts[i] = rad_to_counts(float(self.q[i]), self.counts_per_rev, 0, 1)
-            fb.velocity_counts_per_s[i] = round(float(self.qd[i]) * self.counts_per_rev / TWO_PI)
-        return fb
+        return fb.torque_limited
 
     def advance(self, elapsed_s: float) -> bool:
         """Real time, between SYNCs: integrate ``elapsed_s`` under the active torque."""

@@ -9,6 +9,18 @@ around the shared plant (DESIGN, bus protocol, lock-step)::
     feedback = plant.sync(torques, enables)        # integrate, apply new torque, sample encoders
     node.sync_feedback(position, velocity, torque_nm, limited, now)  # update OD, protect, TPDOs
 
+or, so that the feedback is on the bus before any of the bookkeeping is done, in three::
+
+    feedback = plant.sample()                      # integrate up to the SYNC, latch the encoders
+    node.sync_sample(position, velocity, now, out) # the TPDOs that map only position/velocity
+    torque_unm, enabled = node.sync_command(now)
+    limited = plant.apply(torques, enables)
+    node.sync_feedback(position, velocity, torque_nm, limited, now)  # the other TPDOs
+
+The frames are the same either way; only their order within the SYNC differs (the early
+TPDOs first). A caller that finds :attr:`DriveNode.fast_sample` set may pack the one early
+TPDO itself instead of calling :meth:`DriveNode.sync_sample` (see there).
+
 Everything the node knows about its objects (type, access, default, limits) comes from
 the EDS through :class:`~drivers.cia402.od.DriveDictionary`; the node only adds the
 behaviour of the objects that have one (controlword, mode, PDO parameters, ...).
@@ -84,6 +96,10 @@ _I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
 _GENERIC, _CONTROLWORD, _TARGET_UNM = 0, 1, 2
 #: Marks the plan of an RPDO that maps exactly (controlword, 0x2071): sync_command applies it inline.
 _FAST_PLAN = ("controlword", "target torque")
+#: The objects a synchronous TPDO may map to go out before the SYNC's bookkeeping: the values
+#: latched from the encoders at the SYNC, which no command, state or protection changes.
+SAMPLED = (POSITION_ACTUAL, VELOCITY_ACTUAL)
+_POS_VEL = (0, 1)  # sample order of the default TPDO2 mapping
 
 
 class DriveNode:
@@ -95,9 +111,20 @@ class DriveNode:
     """
 
     def __init__(self, node_id: int, send: Send, *, dictionary: DriveDictionary | None = None,
-                 lockstep: bool = True, sdo_timeout_s: float = 1.0):
+                 lockstep: bool = True, sdo_timeout_s: float = 1.0,
+                 on_sample_plan_change: Callable[[], None] | None = None):
         self.node_id = cob.check_node_id(node_id)
         self._send_raw = send
+        #: Called whenever :attr:`fast_sample` or the set of early TPDOs may have changed.
+        self._on_sample_plan_change = on_sample_plan_change
+        #: ``(cob_id, codec, guard)`` when this SYNC's early TPDOs are exactly one frame
+        #: ``codec.pack(position, velocity)`` on ``cob_id`` at every SYNC (OPERATIONAL, one early
+        #: TPDO, transmission type 1, mapping 0x6064 then 0x606C) while ``|velocity| < guard``
+        #: [counts/s] (at and above it the overspeed protection may trip); else None.
+        self.fast_sample: tuple[int, object, float] | None = None
+        self._early_tpdos: list[pdo.PdoChannel] = []
+        self._late_tpdos: list[pdo.PdoChannel] = []
+        self._sampled = False  # sync_sample() ran for this SYNC
         self.od = dictionary or DriveDictionary.from_eds(node_id=node_id)
         self.lockstep = lockstep
         self.traffic = TrafficCounters()
@@ -157,6 +184,7 @@ class DriveNode:
         self._set_state(State.SWITCH_ON_DISABLED)
         self._restart_heartbeat()
         self._after_change()
+        self._update_sample_plan()
 
     def on_nmt(self, data: bytes | bytearray, now: float) -> None:
         """An NMT node-control frame (COB-ID 0x000), addressed or broadcast."""
@@ -204,6 +232,8 @@ class DriveNode:
             self._restart_heartbeat()
         else:
             self.traffic.nmt_wrong_length += 1
+            return
+        self._update_sample_plan()  # the early TPDOs are sent in OPERATIONAL only
 
     def _leave_operational(self, new_state: NmtState) -> None:
         was = self.nmt_state
@@ -383,9 +413,60 @@ class DriveNode:
     def torque_enabled(self) -> bool:
         return self.state is _ENABLED and self._values[MODE_DISPLAY] == _CSTq
 
+    def sync_sample(self, position_counts: int, velocity_counts_per_s: int, now: float,
+                    out: list[tuple[int, bytes]]) -> None:
+        """The part of a SYNC that can go before :meth:`sync_command`: append to ``out`` the
+        ``(cob_id, data)`` of this SYNC's synchronous TPDOs that map nothing but position
+        actual 0x6064 and velocity actual 0x606C, packed from the encoder values just latched.
+
+        Nothing that the bookkeeping reads changes, so what :meth:`sync_command` and
+        :meth:`sync_feedback` do afterwards is what they did without it; :meth:`sync_feedback`
+        then sends only the other synchronous TPDOs. Except at a velocity that may trip the
+        overspeed protection: then nothing is sent here and :meth:`sync_feedback` sends all of
+        them, after the fault's EMCY, as without this call.
+        """
+        p = int(position_counts)
+        w = int(velocity_counts_per_s)
+        if abs(w) >= self._overspeed_counts_per_s:
+            return  # the fault this velocity may cause goes out before the feedback showing it
+        self._sampled = True
+        if self.nmt_state is not _OPERATIONAL or not self._early_tpdos:
+            return
+        if not _I32_MIN <= p <= _I32_MAX:
+            p = _saturate_i32(p)
+        if not _I32_MIN <= w <= _I32_MAX:
+            w = _saturate_i32(w)
+        for c in self._early_tpdos:
+            t = c.transmission_type
+            if t > 1:
+                n = c.sync_counter + 1
+                if n < t:
+                    c.sync_counter = n
+                    continue
+                c.sync_counter = 0
+            order = c.sample_order
+            if order == _POS_VEL:
+                data = c.codec.pack(p, w)
+            else:
+                pw = (p, w)
+                data = c.codec.pack(*[pw[j] for j in order])
+            if t == 0:
+                if data == c.last_data:
+                    continue
+                c.last_data = data
+            c.last_tx_s = now
+            c.event_pending = False
+            self.tpdos_sent += 1
+            out.append((c.cob_id, data))
+
     def sync_feedback(self, position_counts: int, velocity_counts_per_s: int, torque_actual_nm: float,
-                      torque_limited: bool, now: float | None = None) -> None:
-        """Second half of a SYNC: latch the encoder, protect, send the synchronous TPDOs."""
+                      torque_limited: bool, now: float | None = None, *, sampled: bool = False) -> None:
+        """Second half of a SYNC: latch the encoder, protect, send the synchronous TPDOs.
+
+        After :meth:`sync_sample` only the TPDOs it did not send. ``sampled=True`` tells the
+        node that the caller sent this SYNC's early TPDO itself, packed with
+        :attr:`fast_sample` (valid only while that is set): it is counted here.
+        """
         if now is not None:
             self._now = now
         v = self._values
@@ -406,9 +487,20 @@ class DriveNode:
                 self._fault(EmcyCode.VELOCITY_CONTROLLER, f"overspeed {rpm:.0f} rpm > {limit_rpm} rpm")
         if self._dirty or self._event_cyclic or self._event_pending:
             self._after_change()
+        if self._sampled:
+            self._sampled = False
+            tpdos = self._late_tpdos
+        elif sampled:
+            c = self._early_tpdos[0]  # the fast_sample channel: type 1, sent at every SYNC
+            c.last_tx_s = self._now
+            c.event_pending = False
+            self.tpdos_sent += 1
+            tpdos = self._late_tpdos
+        else:
+            tpdos = self._sync_tpdos
         if self.nmt_state is _OPERATIONAL:
             send = self._send_raw
-            for c in self._sync_tpdos:
+            for c in tpdos:
                 if c.transmission_type == 0:
                     data = self._pack(c)
                     if data != c.last_data:
@@ -420,7 +512,7 @@ class DriveNode:
                     # _transmit(c, _pack(c)), inlined: this runs for every drive at every SYNC
                     if c.derived:
                         self._materialize()
-                    data = c.last_data = c.codec.pack(*c.getter(v))
+                    data = c.codec.pack(*c.getter(v))
                     c.last_tx_s = self._now
                     c.event_pending = False
                     self.tpdos_sent += 1
@@ -729,6 +821,23 @@ class DriveNode:
             else:
                 c.plan = tuple(plan)
         self._sync_rpdos = [c for c in self._rpdos if c.valid and c.synchronous]
+        for c in self._sync_tpdos:
+            c.sample_order = (tuple(SAMPLED.index(k) for k in c.keys)
+                              if all(k in SAMPLED for k in c.keys) else None)
+        self._early_tpdos = [c for c in self._sync_tpdos if c.sample_order is not None]
+        self._late_tpdos = [c for c in self._sync_tpdos if c.sample_order is None]
+        self._update_sample_plan()
+
+    def _update_sample_plan(self) -> None:
+        """:attr:`fast_sample` from the early TPDOs and the NMT state; tells the owner."""
+        fast = None
+        if self.nmt_state is _OPERATIONAL and len(self._early_tpdos) == 1:
+            c = self._early_tpdos[0]
+            if c.transmission_type == 1 and c.sample_order == _POS_VEL and c.codec.format == "<ii":
+                fast = (c.cob_id, c.codec, self._overspeed_counts_per_s)
+        self.fast_sample = fast
+        if self._on_sample_plan_change is not None:
+            self._on_sample_plan_change()
 
     def _refresh_limits(self) -> None:
         """Cached thresholds of the SYNC path, from the objects they come from."""
@@ -736,12 +845,14 @@ class DriveNode:
         try:
             limit_rpm = int(v[(PROTECTION, 4)])
             counts_per_rev = int(v[ENCODER_INCREMENTS]) / (int(v[MOTOR_REVOLUTIONS]) or 1)
+            # The exact check (in rpm) runs only above 99.9 % of the limit in counts/s: the
+            # margin covers the rounding of this conversion.
+            threshold = 0.999 * limit_rpm * counts_per_rev / 60.0
         except (KeyError, ZeroDivisionError):
-            self._overspeed_counts_per_s = 0.0  # always run the exact check
-            return
-        # The exact check (in rpm) runs only above 99.9 % of the limit in counts/s: the
-        # margin covers the rounding of this conversion.
-        self._overspeed_counts_per_s = 0.999 * limit_rpm * counts_per_rev / 60.0
+            threshold = 0.0  # always run the exact check
+        if threshold != self._overspeed_counts_per_s:
+            self._overspeed_counts_per_s = threshold
+            self._update_sample_plan()  # fast_sample carries it
 
     def _restart_heartbeat(self) -> None:
         period = int(self._values[HEARTBEAT_MS]) * 1e-3

@@ -64,8 +64,12 @@ class PdoChannel:
     torque_range: tuple[int, int] = (0, 0)  # fast path: saturation of the torque entry
     #: The mapping holds objects whose value the node derives on demand (TPDO).
     derived: bool = False
+    #: Synchronous TPDO mapping nothing but position and velocity actual: for each entry, 0
+    #: (position) or 1 (velocity), so it can be packed from the encoder sample alone (None: not).
+    sample_order: tuple[int, ...] | None = None
     # run time
     sync_counter: int = 0
+    #: The data last sent, for the channels that compare with it (event-driven, acyclic synchronous).
     last_data: bytes | None = None
     last_tx_s: float = float("-inf")
     event_pending: bool = False
