@@ -10,13 +10,15 @@ All in one run, next to the machine's stall floor measured in the same run:
   the longest gap (before and after the measurements).
 * in-process per-SYNC cost (no inter-process receive path): the frames of a cycle (4 RPDO1 +
   SYNC) handed straight to the emulator's dispatcher, robot plant, TPDO2 out on a uvcan bus
-  whose peer drains it; percentiles of the whole cycle and of the emulator's own work
-  (the emulator's histograms: SYNC processing minus ``plant.sync``).
+  whose peer drains it; percentiles of the whole cycle and, from the emulator's histograms,
+  of the SYNC's split: SYNC -> its 4 TPDO2 handed to the bus (plant.sample, packing, one
+  ``send_many``), then the bookkeeping after them (RPDOs, state machines, plant.apply,
+  protections, TPDO1/EMCY), the whole processing, the plant's part and the emulator's own.
 * real time over uvcan between two processes: ``edcal emulate`` (real time, robot plant,
   spinning) and a master paced at ``--rate`` (SYNC at each period start, the 4 TPDO2 awaited
   until 80 % of the period, 4 RPDO1): feedback latency and late feedback on the master's side;
-  SYNC interval, processing, plant time against wall time and held / overwritten commands
-  on the emulator's.
+  SYNC interval, the same split, plant time against wall time and held / overwritten
+  commands on the emulator's.
 * lock-step over uvcan between two processes: ``edcal emulate --lockstep --plant robot`` in a
   child process (pinned to one CPU when there are two), the master in this one (the other
   CPU). Two masters in turn, each for ``--cycles`` cycles:
@@ -24,7 +26,7 @@ All in one run, next to the machine's stall floor measured in the same run:
   TPDO2 (the least a master can do);
   ``driver``: :class:`drivers.cia402.master.Cia402Master` ``write()`` + ``read()``.
   Reported: cycles per second and the master's round trip percentiles; then the emulator's own
-  report (SYNC processing, plant and own-work percentiles, as seen by the emulator).
+  report (the SYNC's split as above, as seen by the emulator).
 
 Numbers are printed, never asserted.
 """
@@ -48,6 +50,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 CPUS = sorted(os.sched_getaffinity(0))
+#: The emulator's timing histograms of a SYNC (EmulatorReport.timing), in print order.
+SPLIT = ("feedback", "bookkeeping", "processing", "plant", "own")
+SPLIT_LABELS = {"feedback": "SYNC -> 4 TPDO2 handed to the bus", "bookkeeping": "bookkeeping after the TPDO2",
+                "processing": "SYNC processing (all)", "plant": "  plant (sample + apply)",
+                "own": "  emulator's own work"}
 
 
 def log(msg: str) -> None:
@@ -123,7 +130,7 @@ def in_process(cycles: int) -> dict:
             while drain() is not None:
                 pass
         report = emu.report()
-    return {"cycle": percentiles_us(samples), "emulator": {k: report.timing[k] for k in ("processing", "plant", "own")}}
+    return {"cycle": percentiles_us(samples), "emulator": {k: report.timing[k] for k in SPLIT}}
 
 
 # -- two processes ------------------------------------------------------------------------------
@@ -210,7 +217,7 @@ def two_processes(cycles: int) -> dict:
                 os.sched_setaffinity(0, set(CPUS))
     if report_path.exists():
         rep = json.loads(report_path.read_text())
-        out["emulator"] = {k: rep["timing"][k] for k in ("sync_interval", "processing", "plant", "own")}
+        out["emulator"] = {k: rep["timing"][k] for k in ("sync_interval",) + SPLIT}
         out["emulator"]["syncs"] = rep["syncs"]
     else:
         out["emulator_error"] = err
@@ -290,7 +297,7 @@ def real_time(cycles: int, rate_hz: float) -> dict:
                 os.sched_setaffinity(0, set(CPUS))
     if report_path.exists():
         rep = json.loads(report_path.read_text())
-        out["emulator"] = {k: rep["timing"][k] for k in ("sync_interval", "processing", "plant", "own")}
+        out["emulator"] = {k: rep["timing"][k] for k in ("sync_interval",) + SPLIT}
         for k in ("syncs", "plant_time_s", "wall_since_first_sync_s", "plant_advances", "rpdo_held", "rpdo_overwritten",
                   "bus_dropped_received"):
             out["emulator"][k] = rep[k]
@@ -337,6 +344,11 @@ def _fmt(p: dict) -> str:
             f"max {p['max']:.1f} us (n {p['n']})")
 
 
+def _print_split(timing: dict, indent: str) -> None:
+    for k in SPLIT:
+        print(f"{indent}{SPLIT_LABELS[k]:{38 - len(indent)}s}{_fmt(timing[k])}")
+
+
 def _print(r: dict) -> None:
     for key, label in (("stall_floor", "stall floor before"), ("stall_floor_after", "stall floor after ")):
         f = r[key]
@@ -345,10 +357,8 @@ def _print(r: dict) -> None:
               f"({f['seconds']} s busy loop)")
     ip = r["in_process"]
     print("in process (4 RPDO1 + SYNC dispatched, robot plant, 4 TPDO2 sent with send_many):")
-    print(f"  whole cycle:            {_fmt(ip['cycle'])}")
-    print(f"  SYNC processing:        {_fmt(ip['emulator']['processing'])}")
-    print(f"    plant.sync:           {_fmt(ip['emulator']['plant'])}")
-    print(f"    emulator's own work:  {_fmt(ip['emulator']['own'])}")
+    print(f"  {'whole cycle':36s}{_fmt(ip['cycle'])}")
+    _print_split(ip["emulator"], "  ")
     tp = r["two_processes"]
     print(f"lock-step over uvcan, emulator and master in two processes "
           f"({'pinned to separate CPUs' if tp['pinned'] else 'one CPU, not pinned'}):")
@@ -360,9 +370,7 @@ def _print(r: dict) -> None:
     if "emulator" in tp:
         e = tp["emulator"]
         print(f"  as seen by the emulator ({e['syncs']} SYNC, both masters):")
-        print(f"    SYNC processing:      {_fmt(e['processing'])}")
-        print(f"      plant.sync:         {_fmt(e['plant'])}")
-        print(f"      own work:           {_fmt(e['own'])}")
+        _print_split(e, "    ")
     else:
         print(f"  emulator report missing: {tp.get('emulator_error', '')[-500:]}")
     rt = r["real_time"]
@@ -378,10 +386,8 @@ def _print(r: dict) -> None:
               f"{e['wall_since_first_sync_s']:.4f} s of wall time, {e['plant_advances']} integrations between "
               f"SYNCs; {e['rpdo_held']} held commands, {e['rpdo_overwritten']} overwritten, {e['faults']} faults, "
               f"{e['bus_dropped_received']} frames lost in its receive queue")
-        print(f"    SYNC interval:        {_fmt(e['sync_interval'])}")
-        print(f"    SYNC processing:      {_fmt(e['processing'])}")
-        print(f"      plant.sync:         {_fmt(e['plant'])}")
-        print(f"      own work:           {_fmt(e['own'])}")
+        print(f"    {'SYNC interval':34s}{_fmt(e['sync_interval'])}")
+        _print_split(e, "    ")
     else:
         print(f"  emulator report missing: {rt.get('emulator_error', '')[-500:]}")
 

@@ -4,14 +4,25 @@ The :class:`Emulator` owns a python-can bus, the :class:`~plant_emulator.drive.D
 objects (node ids 1..4 = joints 1..4) and the plant. It routes every received frame
 (NMT to all nodes, SYNC to the cycle orchestration, SDO/RPDO to the node whose COB-ID
 it is), runs the nodes' timers (heartbeat, SDO timeout, SYNC watchdog) and, on each
-SYNC, does the cycle of DESIGN section 4:
+SYNC, does the cycle of DESIGN section 4, feedback first:
 
-1. ``cmd, enabled = node.sync_command(now)`` for every node (RPDO1 received since the
-   last SYNC takes effect now; without one the previous command stays),
-2. ``feedback = plant.sync(cmd, enabled[, elapsed_s])``: the plant integrates up to this
-   SYNC with the torque that was active, applies the new torque, samples the encoders,
-3. ``node.sync_feedback(...)`` for every node: protections, TPDOs; the frames of the SYNC
-   go out together at the end (``send_many`` on uvcan).
+1. ``feedback = plant.sample([elapsed_s])``: the plant integrates up to this SYNC under the
+   torque that was active and latches the encoders;
+2. the synchronous TPDOs that map only position and velocity actual (the default TPDO2) go
+   out at once, in one ``send_many`` on uvcan (packed straight into their frames when every
+   node has the default mapping, :attr:`DriveNode.fast_sample`), else ``node.sync_sample``;
+3. the bookkeeping: ``cmd, enabled = node.sync_command(now)`` for every node (RPDO1 received
+   since the last SYNC takes effect now; without one the previous command stays; state
+   machine, RPDO watchdog), ``plant.apply(cmd, enabled)``, then ``node.sync_feedback(...)``:
+   protections (overspeed on the sampled velocity, the torque limit flag of the apply:
+   statusword bit 11), the other synchronous TPDOs, TPDO1 on change, EMCY; these frames go
+   out together after the feedback.
+
+The physics is that of ``plant.sync`` (sample + apply is bit-identical to it): a sample does
+not depend on the command applied at the same instant. On the bus only the order within a
+SYNC changes: the feedback TPDOs come before the EMCY/TPDO1 this SYNC causes (docs/bus-protocol.md,
+section 3). A plant with ``sync`` only is served in the combined order (commands, ``plant.sync``,
+feedback, all frames at the end).
 
 Two clocks for the plant:
 
@@ -19,24 +30,32 @@ Two clocks for the plant:
   SYNC, so a run is deterministic and independent of the machine's speed. The wall clock
   (``clock``) drives heartbeats and the SYNC watchdog (0x2100:03 ms) only.
 * **real time** (``lockstep=False``): plant time follows ``clock``. A SYNC integrates the
-  wall time since the previous plant call (``plant.sync(cmd, enabled, elapsed_s=now - last)``);
-  when no SYNC came for 1.5 nominal periods the loop integrates on its own
-  (``plant.advance(now - last)``), so the robot keeps moving, and coasting, whatever the
-  controller does; a drive that turns its torque off between SYNCs (SYNC watchdog, injected
-  fault, NMT) does so at once. The drives' watchdogs run in real time: 10 SYNC periods
-  without RPDO (0x2100:01), 10 nominal periods 0x1006 without SYNC (0x2100:02).
+  wall time since the previous plant call (``plant.sample(elapsed_s=now - last)``); when no
+  SYNC came for 1.5 nominal periods the loop integrates on its own (``plant.advance(now -
+  last)``), so the robot keeps moving, and coasting, whatever the controller does; a drive
+  that turns its torque off between SYNCs (SYNC watchdog, injected fault, NMT) does so at
+  once. With ``advance_step_s`` (a plant that integrates in fixed sub-steps of that length
+  and carries the rest: the robot plant) the loop integrates each sub-step between SYNCs as
+  its end passes, the sub-step boundaries lying a quarter period before the SYNCs, so a SYNC
+  on time only latches the encoders (and sees exactly the lock-step plant). The drives'
+  watchdogs run in real time: 10 SYNC periods without RPDO (0x2100:01), 10 nominal periods
+  0x1006 without SYNC (0x2100:02).
 
 The plant interface: ``plant.sync(target_torque_unm: int64[n], enabled: bool[n]) -> feedback``
-(real time: a third argument ``elapsed_s`` and ``plant.advance(elapsed_s)``), with
-``feedback.position_counts`` (int64), ``velocity_counts_per_s`` (int64), ``torque_actual_nm``
-(float64), ``torque_limited`` (bool), plus ``plant.time_s``; ``plant.desc`` (optional) gives the
-drive ratings the object dictionary reports (:mod:`plant_emulator.drive.ratings`).
+and, optionally, its halves ``plant.sample([elapsed_s]) -> feedback`` and
+``plant.apply(target_torque_unm, enabled) -> torque_limited`` (real time: ``elapsed_s`` and
+``plant.advance(elapsed_s)``), with ``feedback.position_counts`` (int64),
+``velocity_counts_per_s`` (int64), ``torque_actual_nm`` (float64), ``torque_limited`` (bool),
+plus ``plant.time_s``; ``plant.desc`` (optional) gives the drive ratings the object dictionary
+reports (:mod:`plant_emulator.drive.ratings`).
 
 The receive loop polls the bus without sleeping for ``busy_poll_s`` after each frame
 (``busy_poll_s < 0``: always), through uvcan's ``recv_raw`` when the bus is uvcan, so a SYNC
 is answered microseconds after it arrives; waking a sleeping process costs tens of
-microseconds on these machines. Fault injection (:mod:`plant_emulator.faults`) hooks into the
-receive path, the SYNC and the send path only when a plan asks for it.
+microseconds on these machines. The nodes' timers run right after a SYNC's work when they
+would fall due within the next period, so they do not delay the next SYNC's answer. Fault
+injection (:mod:`plant_emulator.faults`) hooks into the receive path, the SYNC and the send
+path only when a plan asks for it.
 """
 
 from __future__ import annotations
@@ -44,6 +63,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import struct
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -62,6 +82,12 @@ from plant_emulator.faults import FaultPlan, SyncActions
 
 #: Real time: the loop integrates the plant itself after this many nominal periods without SYNC.
 ADVANCE_AFTER_PERIODS = 1.5
+#: Real time with a sub-stepped plant: no integration between SYNCs from this fraction of a
+#: period before the expected SYNC until it came (one sub-step takes a few microseconds).
+QUIET_BEFORE_SYNC = 0.05
+#: ... and the sub-step boundaries lie this fraction of a period (at most half a sub-step)
+#: before the SYNCs, so the step up to a SYNC is integrated before the SYNC arrives.
+STEP_LEAD = 0.25
 _NOT_PLAIN = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
 # Kinds of routed identifiers.
 _R_RPDO, _R_SYNC, _R_NMT, _R_SDO = range(4)
@@ -151,8 +177,10 @@ class EmulatorReport:
     #: it stalled), and copies its peers refused (None on other interfaces).
     bus_dropped_received: int | None = None
     bus_dropped_sent: int | None = None
-    #: Percentile summaries [us]: sync_interval (between SYNC arrivals), processing (SYNC
-    #: received -> its frames handed to the bus), plant (plant.sync), own (processing - plant).
+    #: Percentile summaries [us]: sync_interval (between SYNC arrivals), feedback (SYNC received
+    #: -> its feedback TPDOs handed to the bus), processing (SYNC received -> all its work done,
+    #: its frames handed to the bus), bookkeeping (processing after the feedback), plant
+    #: (plant.sample + plant.apply, or plant.sync), own (processing - plant).
     timing: dict = field(default_factory=dict)
     injections: list[dict] = field(default_factory=list)
 
@@ -183,7 +211,8 @@ class EmulatorReport:
                          f"(it stalled), {self.bus_dropped_sent} copies refused by full peer queues")
         lines.append(f"commands: {self.rpdo_held} SYNC with no new RPDO for an enabled drive (previous "
                      f"command held), {self.rpdo_overwritten} RPDO replaced before their SYNC")
-        for name, label in (("sync_interval", "SYNC interval"), ("processing", "SYNC processing"),
+        for name, label in (("sync_interval", "SYNC interval"), ("feedback", "SYNC -> feedback handed to the bus"),
+                            ("processing", "SYNC processing"), ("bookkeeping", "  after the feedback"),
                             ("plant", "  of which plant"), ("own", "  emulator's own")):
             t = self.timing.get(name)
             if t and t["n"]:
@@ -223,6 +252,10 @@ class Emulator:
     :param busy_poll_s: after each frame, poll the bus without sleeping this long (< 0: always).
     :param faults: a :class:`~plant_emulator.faults.FaultPlan` (None: no injection).
     :param exit: what an injected power loss calls with the exit status (``os._exit``).
+    :param advance_step_s: real time: the plant's fixed sub-step (it integrates wall time in
+        steps of this length and carries the rest, like the robot plant); the loop then
+        integrates each sub-step between SYNCs (see :meth:`_advance_due`). None: only when a
+        SYNC is late.
     """
 
     def __init__(self, bus: can.BusABC, plant, *, node_ids: Iterable[int] = (1, 2, 3, 4),
@@ -230,7 +263,7 @@ class Emulator:
                  clock: Callable[[], float] = time.monotonic, poll_interval_s: float = 1e-3,
                  recv_timeout_s: float = 0.02, busy_poll_s: float = 0.0,
                  cycle_period_s: float | None = None, faults: FaultPlan | None = None,
-                 exit: Callable[[int], None] = os._exit):
+                 exit: Callable[[int], None] = os._exit, advance_step_s: float | None = None):
         if not lockstep and not callable(getattr(plant, "advance", None)):
             raise ValueError(
                 f"real-time mode needs a plant with advance(elapsed_s) and sync(..., elapsed_s); "
@@ -245,9 +278,14 @@ class Emulator:
         self._exit = exit
         self.report_data = EmulatorReport(mode="lock-step" if lockstep else "real time")
         ratings = ratings_of_plant(plant)
+        #: The fused feedback of a SYNC (see _build_sample_plan); None: to be built.
+        self._sample_plan = None
         self.nodes = [DriveNode(nid, self._send, lockstep=lockstep,
-                                dictionary=rated_dictionary(DriveDictionary.from_eds(eds_path, nid), ratings))
+                                dictionary=rated_dictionary(DriveDictionary.from_eds(eds_path, nid), ratings),
+                                on_sample_plan_change=self._invalidate_sample_plan)
                       for nid in node_ids]
+        # A plant that offers the two halves of a SYNC lets the feedback go out first.
+        self._split = callable(getattr(plant, "sample", None)) and callable(getattr(plant, "apply", None))
         n = len(self.nodes)
         self._index_of = {node.node_id: i for i, node in enumerate(self.nodes)}
         period = cycle_period_s or getattr(plant, "cycle_period_s", None)
@@ -275,13 +313,24 @@ class Emulator:
         self._msg_pool: list[can.Message] = []
         # real-time plant clock
         self._plant_started = False
+        self._lead_pending = False
         self._plant_last = 0.0
         self._first_sync = 0.0
         self._advance_after_s = ADVANCE_AFTER_PERIODS * self.cycle_period_s
+        if advance_step_s is not None and not 0.0 < advance_step_s <= self.cycle_period_s:
+            raise ValueError(f"advance_step_s must be in (0, cycle period {self.cycle_period_s * 1e6:g} us], "
+                             f"got {advance_step_s * 1e6:g} us")
+        # Real time, a plant that integrates in fixed sub-steps: step between SYNCs (see _advance_due).
+        self._advance_step_s = float(advance_step_s) if advance_step_s and not lockstep else 0.0
+        self._step_lead_s = min(STEP_LEAD * self.cycle_period_s, 0.5 * self._advance_step_s)
+        self._advance_guard_s = QUIET_BEFORE_SYNC * self.cycle_period_s
+        self._grid_origin = 0.0  # wall time of the plant's sub-step boundary 0
         # timing statistics
         self._last_sync_arrival = None
         self.sync_interval = LatencyHistogram()
+        self.feedback_time = LatencyHistogram()
         self.processing = LatencyHistogram()
+        self.bookkeeping = LatencyHistogram()
         self.plant_time = LatencyHistogram()
         self.own_time = LatencyHistogram()
         # run() parameters (service() checks them)
@@ -295,6 +344,8 @@ class Emulator:
         self._next_service = -math.inf  # when service() is next due (run() loop)
         # Received frames need no look by the fault plan (run() may take the RPDO shortcut).
         self._rx_plain = self.faults is None or not self.faults.drops_received
+        # Nor do the SYNCs and what they send (the fused feedback may be used).
+        self._plain_sync = self.faults is None or not (self.faults.acts_at_sync or self.faults.acts_on_sent)
         # The unit kernels compile (or load from numba's cache) on first call; do it now
         # rather than inside the first SYNC, where it would stall the heartbeats.
         nm_to_micro_nm(0.0)
@@ -355,10 +406,17 @@ class Emulator:
                 if frame is not None:
                     cob_id, flags, data = frame
                     route = self._route.get(cob_id)
-                    if route is not None and route[0] == _R_RPDO and not flags and self._rx_plain:
-                        # the cyclic case of _dispatch, inlined
-                        report.frames_received += 1
-                        route[1].on_rpdo(route[2], data, now)
+                    if route is not None and not flags and self._rx_plain:
+                        # the cyclic cases of _dispatch, inlined
+                        kind = route[0]
+                        if kind == _R_RPDO:
+                            report.frames_received += 1
+                            route[1].on_rpdo(route[2], data, now)
+                        elif kind == _R_SYNC and not data:
+                            report.frames_received += 1
+                            self._on_sync(route[1], now)
+                        else:
+                            dispatch(cob_id, flags, data, now)
                     else:
                         dispatch(cob_id, flags, data, now)
                     if busy > 0:
@@ -379,10 +437,10 @@ class Emulator:
             self._transmit(held.popleft()[1])
         next_due = self._next_poll
         if not self.lockstep and self._plant_started:
-            due = self._plant_last + self._advance_after_s
+            due = self._advance_due()
             if now >= due:
                 self._advance_plant(now)
-                due = now + self._advance_after_s
+                due = self._advance_due()
             next_due = min(next_due, due)
         if now >= self._next_poll:
             self.poll(now)
@@ -493,71 +551,255 @@ class Emulator:
     # ------------------------------------------------------------------ SYNC
 
     def _on_sync(self, node_indices: list[int], now: float) -> None:
-        clock = self.clock
+        """One SYNC (the cycle of the module docstring); ``now`` is its arrival."""
         r = self.report_data
         r.syncs += 1
         k = r.syncs
+        if self._split:
+            t_fed, plant_s = self._sync_split(node_indices, now, k)
+        else:
+            t_fed, plant_s = self._sync_combined(node_indices, now, k)
+        done = self.clock()
+        # Statistics and checks after the frames are out: none of this is on the SYNC's path.
         if not self._period_checked:
             self._check_period()
         last = self._last_sync_arrival
         if last is not None:
             self.sync_interval.add(now - last)
         self._last_sync_arrival = now
-        self._batch = batch = []
-        try:
-            plant_s, acts = self._sync_cycle(node_indices, now, k)
-        finally:
-            self._batch = None
-        plan = self.faults
-        if acts is not None or (plan is not None and plan.acts_on_sent):
-            self._flush_injected(batch, acts, k, now)
-        elif batch:
-            self._transmit(batch)
-        done = clock() - now
-        self.processing.add(done)
+        self.feedback_time.add(t_fed - now)
+        self.processing.add(done - now)
+        self.bookkeeping.add(done - t_fed)
         self.plant_time.add(plant_s)
-        self.own_time.add(done - plant_s)
+        self.own_time.add(done - now - plant_s)
         if k >= self._max_syncs:
             self.request_stop(f"{k} SYNC served")
+        # The nodes' timers fall due at any phase of the cycle; while the next SYNC is a
+        # period away, run them now rather than when they would delay that SYNC's answer.
+        if self._next_poll < done + self.cycle_period_s:
+            self._next_poll = done
+            if done < self._next_service:
+                self._next_service = done
 
-    def _sync_cycle(self, node_indices: list[int], now: float, k: int) -> tuple[float, SyncActions | None]:
-        """Commands, plant, injections due, feedback (the frames go into ``self._batch``)."""
+    def _sample_elapsed(self, now: float) -> float:
+        """Real time: the wall time the plant integrates at this SYNC (the first starts it)."""
+        if self._plant_started:
+            elapsed = now - self._plant_last
+        else:
+            elapsed = 0.0  # plant time starts here: the first SYNC only applies and samples
+            self._plant_started = True
+            self._first_sync = now
+            self._grid_origin = now - self._step_lead_s
+            self._lead_pending = self._step_lead_s > 0.0
+        self._plant_last = now
+        return elapsed if elapsed > 0.0 else 1e-12
+
+    def _place_step_grid(self) -> None:
+        """After the first SYNC: carry ``STEP_LEAD`` into the plant's sub-step remainder, so its
+        boundaries lie that long before the SYNCs (no integration: less than a sub-step)."""
+        self._lead_pending = False
+        self.plant.advance(self._step_lead_s)
+
+    def _sync_split(self, node_indices: list[int], now: float, k: int) -> tuple[float, float]:
+        """Sample, send the feedback, then the drives' bookkeeping and the new commands.
+
+        Returns when the feedback was handed to the bus and the time spent in the plant.
+        """
         clock = self.clock
-        nodes = self.nodes
-        cmd, enabled = self._cmd, self._enabled
-        for i in node_indices:
-            cmd[i], enabled[i] = nodes[i].sync_command(now)
         plant = self.plant
+        # 1. integrate up to this SYNC under the active torque, latch the encoders
         t_plant = clock()
         if self.lockstep:
-            fb = plant.sync(cmd, enabled)
-        else:
-            if self._plant_started:
-                elapsed = now - self._plant_last
-            else:
-                elapsed = 0.0  # plant time starts here: the first SYNC only applies and samples
-                self._plant_started = True
-                self._first_sync = now
+            fb = plant.sample()
+        elif self._plant_started:
+            elapsed = now - self._plant_last
             self._plant_last = now
-            fb = plant.sync(cmd, enabled, elapsed if elapsed > 0.0 else 1e-12)
-        plant_s = clock() - t_plant
+            fb = plant.sample(elapsed if elapsed > 0.0 else 1e-12)
+        else:
+            fb = plant.sample(self._sample_elapsed(now))
+        t_sampled = clock()
         pos = fb.position_counts.tolist()
         vel = fb.velocity_counts_per_s.tolist()
-        tq = fb.torque_actual_nm.tolist()
-        lim = fb.torque_limited.tolist()
-        acts = None
+        # 2. the feedback TPDOs, in one write
+        fast = self._sample_plan
+        if (self._plain_sync and fast is not None and fast[0] is node_indices and fast[1] is not None
+                and -fast[3] < min(vel) and max(vel) < fast[3] and not self._frozen and not self._dead):
+            # the common case: every node's feedback packed straight into its frame
+            try:
+                fast[1](pos, vel)
+            except struct.error:  # beyond i32: the nodes saturate (below)
+                pass
+            else:
+                try:
+                    self.bus.send_many(fast[2])
+                    self.report_data.frames_sent += len(fast[2])
+                except can.CanError:
+                    self.report_data.send_failures += len(fast[2])
+                t_fed = clock()
+                return t_fed, self._sync_bookkeeping(node_indices, now, k, fb, pos, vel, True, None, None,
+                                                     t_sampled - t_plant)
+        nodes = self.nodes
         plan = self.faults
+        acts = None
         if plan is not None and plan.acts_at_sync:
             acts = plan.at_sync(k, self._fault_time(now))
             if acts is not None:
-                self._apply_sync_actions(acts, pos, now)
+                self._apply_sample_actions(acts, pos)
         if self._frozen:
             for i, p in self._frozen.items():
                 pos[i] = p
                 vel[i] = 0
+        injected = acts is not None or (plan is not None and plan.acts_on_sent)
+        if self._dead:
+            return clock(), t_sampled - t_plant  # power loss at this SYNC: the drives say nothing
+        if fast is None or fast[0] is not node_indices:
+            self._build_sample_plan(node_indices)  # for the next SYNC
+        early: list[tuple[int, bytes]] = []
         for i in node_indices:
-            nodes[i].sync_feedback(pos[i], vel[i], tq[i], lim[i], now)
-        return plant_s, acts
+            nodes[i].sync_sample(pos[i], vel[i], now, early)
+        if injected:
+            if acts is not None and acts.delay is not None:
+                pass  # held together with the rest of the SYNC's frames, after the bookkeeping
+            else:
+                self._flush_injected(early, acts, k, now)
+                early = []
+        elif early:
+            self._transmit(early)
+            early = []
+        t_fed = clock()
+        return t_fed, self._sync_bookkeeping(node_indices, now, k, fb, pos, vel, False, acts, early,
+                                             t_sampled - t_plant)
+
+    def _sync_bookkeeping(self, node_indices: list[int], now: float, k: int, fb, pos: list[int],
+                          vel: list[int], fused: bool, acts: SyncActions | None,
+                          early: list[tuple[int, bytes]] | None, plant_s: float) -> float:
+        """The rest of a SYNC once its feedback is out: new commands, state machines,
+        watchdogs, ``plant.apply``, protections, TPDO1/EMCY. ``early``: feedback frames an
+        injected delay holds with these. Returns the time spent in the plant (``plant_s``, the
+        sample's, plus the apply's)."""
+        clock = self.clock
+        nodes = self.nodes
+        plant = self.plant
+        plan = self.faults
+        injected = acts is not None or (plan is not None and plan.acts_on_sent)
+        cmd, enabled = self._cmd, self._enabled
+        self._batch = batch = []
+        try:
+            for i in node_indices:
+                cmd[i], enabled[i] = nodes[i].sync_command(now)
+            t_apply = clock()
+            lim = plant.apply(cmd, enabled).tolist()
+            if self._lead_pending:
+                self._place_step_grid()
+            plant_s += clock() - t_apply
+            tq = fb.torque_actual_nm.tolist()
+            if acts is not None:
+                for inj in acts.faults:
+                    self._apply_injection(inj, now)
+            for i in node_indices:
+                nodes[i].sync_feedback(pos[i], vel[i], tq[i], lim[i], now, sampled=fused)
+        finally:
+            self._batch = None
+        if injected:
+            if early:
+                batch = early + batch
+            self._flush_injected(batch, acts, k, now)
+        elif batch:
+            self._transmit(batch)
+        return plant_s
+
+    def _sync_combined(self, node_indices: list[int], now: float, k: int) -> tuple[float, float]:
+        """A plant with ``sync`` only: commands, plant, feedback, the frames together at the end."""
+        clock = self.clock
+        nodes = self.nodes
+        cmd, enabled = self._cmd, self._enabled
+        self._batch = batch = []
+        try:
+            for i in node_indices:
+                cmd[i], enabled[i] = nodes[i].sync_command(now)
+            plant = self.plant
+            t_plant = clock()
+            if self.lockstep:
+                fb = plant.sync(cmd, enabled)
+            else:
+                fb = plant.sync(cmd, enabled, self._sample_elapsed(now))
+                if self._lead_pending:
+                    self._place_step_grid()
+            plant_s = clock() - t_plant
+            pos = fb.position_counts.tolist()
+            vel = fb.velocity_counts_per_s.tolist()
+            tq = fb.torque_actual_nm.tolist()
+            lim = fb.torque_limited.tolist()
+            acts = None
+            plan = self.faults
+            if plan is not None and plan.acts_at_sync:
+                acts = plan.at_sync(k, self._fault_time(now))
+                if acts is not None:
+                    self._apply_sample_actions(acts, pos)
+                    if acts.die is None:
+                        for inj in acts.faults:
+                            self._apply_injection(inj, now)
+            if self._frozen:
+                for i, p in self._frozen.items():
+                    pos[i] = p
+                    vel[i] = 0
+            for i in node_indices:
+                nodes[i].sync_feedback(pos[i], vel[i], tq[i], lim[i], now)
+        finally:
+            self._batch = None
+        if acts is not None or (plan is not None and plan.acts_on_sent):
+            self._flush_injected(batch, acts, k, now)
+        elif batch:
+            self._transmit(batch)
+        return clock(), plant_s
+
+    def _invalidate_sample_plan(self) -> None:
+        """A node's early TPDOs changed (PDO mapping, NMT state): rebuild the fused plan."""
+        self._sample_plan = None
+
+    def _build_sample_plan(self, indices: list[int]) -> None:
+        """The feedback TPDOs of the nodes ``indices`` (those of one SYNC), packed straight into
+        the frames that go out (uvcan ``send_many``), when every one of them has a
+        :attr:`DriveNode.fast_sample`: ``(indices, pack(positions, velocities), messages, the
+        speed [counts/s] from which a node keeps its feedback for after its bookkeeping)``; else
+        ``(indices, None, [], 0.0)``."""
+        plan = (indices, None, [], 0.0)
+        if self._uvcan and indices:
+            fast = [self.nodes[i].fast_sample for i in indices]
+            if all(f is not None for f in fast):
+                packers, msgs = [], []
+                for i, (cob_id, codec, _) in zip(indices, fast):
+                    buf = bytearray(codec.size)
+                    packers.append((codec.pack_into, buf, i))
+                    msg = can.Message(arbitration_id=cob_id, data=buf, is_extended_id=False)
+                    msg.data = buf  # the frame's data is this buffer, repacked at each SYNC
+                    msgs.append(msg)
+                plan = (indices, _packer(packers), msgs, min(f[2] for f in fast))
+        self._sample_plan = plan
+
+    def _advance_due(self) -> float:
+        """Real time: when to integrate between SYNCs next.
+
+        Without ``advance_step_s``: when no SYNC came for 1.5 periods (then every 1.5 periods),
+        so the robot moves, and coasts, whatever the master does. With it (a plant that
+        integrates in fixed sub-steps and carries the rest): at each sub-step boundary, as it
+        passes, except in the quiet time just before the expected SYNC (until the SYNC is late
+        by half a period); the boundaries lie ``STEP_LEAD`` of a period before the SYNCs (the
+        first SYNC sets the phase), so a SYNC on schedule finds the plant integrated up to it
+        and only latches the encoders, and one off schedule integrates at most about a
+        sub-step.
+        """
+        last = self._plant_last
+        h = self._advance_step_s
+        if not h:
+            return last + self._advance_after_s
+        origin = self._grid_origin
+        boundary = origin + (math.floor((last - origin) / h + 1e-6) + 1) * h + 1e-8
+        last_sync = self._last_sync_arrival if self._last_sync_arrival is not None else last
+        resume = last_sync + self._advance_after_s
+        if last_sync + self.cycle_period_s - self._advance_guard_s <= boundary < resume:
+            return resume
+        return boundary
 
     def _advance_plant(self, now: float) -> None:
         """Real time, no SYNC for a while: integrate up to ``now`` under the active command."""
@@ -623,12 +865,12 @@ class Emulator:
             return float(getattr(self.plant, "time_s", 0.0))
         return now - self._t0
 
-    def _apply_sync_actions(self, acts: SyncActions, pos: list[int], now: float) -> None:
+    def _apply_sample_actions(self, acts: SyncActions, pos: list[int]) -> None:
+        """What an injection does to a SYNC before its feedback goes out: power loss, freezing
+        (the drive faults of ``acts`` come later, with the bookkeeping, as a drive's own would)."""
         if acts.die is not None:
             self._power_loss(acts.die)
             return
-        for inj in acts.faults:
-            self._apply_injection(inj, now)
         for inj in acts.freeze:
             self._frozen[inj.joint] = pos[inj.joint]
         for inj in acts.thaw:
@@ -747,7 +989,8 @@ class Emulator:
             n.faults = [dataclasses.replace(f, time_s=f.time_s - self._t0) for f in n.faults]
         r.rpdo_held = sum(n.traffic.rpdo_held for n in r.nodes)
         r.rpdo_overwritten = sum(n.traffic.rpdo_overwritten for n in r.nodes)
-        r.timing = {"sync_interval": self.sync_interval.summary(), "processing": self.processing.summary(),
+        r.timing = {"sync_interval": self.sync_interval.summary(), "feedback": self.feedback_time.summary(),
+                    "processing": self.processing.summary(), "bookkeeping": self.bookkeeping.summary(),
                     "plant": self.plant_time.summary(), "own": self.own_time.summary()}
         r.injections = self.faults.report() if self.faults is not None else []
         warning = ("the mechanism left its reachable workspace: the plant stopped integrating and "
@@ -758,6 +1001,25 @@ class Emulator:
             stats = self.bus.stats
             r.bus_dropped_received, r.bus_dropped_sent = stats.rx_dropped, stats.tx_dropped
         return r
+
+
+def _packer(packers: list[tuple[Callable, bytearray, int]]) -> Callable[[list[int], list[int]], None]:
+    """``pack(positions, velocities)``: each ``pack_into(buffer, 0, position, velocity)``; for
+    four drives without the loop (this runs at every SYNC, before the feedback goes out)."""
+    if len(packers) == 4:
+        (a, ba, ia), (b, bb, ib), (c, bc, ic), (d, bd, id_) = packers
+
+        def pack4(pos: list[int], vel: list[int]) -> None:
+            a(ba, 0, pos[ia], vel[ia])
+            b(bb, 0, pos[ib], vel[ib])
+            c(bc, 0, pos[ic], vel[ic])
+            d(bd, 0, pos[id_], vel[id_])
+        return pack4
+
+    def pack(pos: list[int], vel: list[int]) -> None:
+        for f, buf, i in packers:
+            f(buf, 0, pos[i], vel[i])
+    return pack
 
 
 def _frame_of(msg: can.Message) -> tuple[int, int, bytes | bytearray]:

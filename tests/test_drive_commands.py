@@ -15,7 +15,7 @@ def test_emulate_without_lockstep_runs_in_real_time(capsys, tmp_path):
 
     report = json.loads(out.read_text())
     assert report["mode"] == "real time" and report["stop_reason"] == "duration reached"
-    assert set(report["timing"]) == {"sync_interval", "processing", "plant", "own"}
+    assert set(report["timing"]) == {"sync_interval", "feedback", "processing", "bookkeeping", "plant", "own"}
 
 
 @pytest.mark.parametrize("argv,needle", [

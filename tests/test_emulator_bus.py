@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -126,6 +127,115 @@ def test_sync_runs_command_plant_feedback_in_order(wire):
     report = emu.report()
     assert report.syncs == 2 and report.plant_time_s == pytest.approx(2e-4)
     assert [n.syncs for n in report.nodes] == [2, 2, 2, 2]
+
+
+class SplitRecordingPlant(RecordingPlant):
+    """A plant offering the two halves of a SYNC; records the order of the calls."""
+
+    def sample(self):
+        self.calls.append("sample")
+        self.time_s += self.cycle_period_s
+        k = sum(1 for c in self.calls if c == "sample")
+        self._fb = Feedback(np.array([k, 10 * k, -k, 0], np.int64), np.array([1, 2, 3, 4], np.int64),
+                            np.zeros(4), np.zeros(4, bool))
+        return self._fb
+
+    def apply(self, target_torque_unm, enabled):
+        assert target_torque_unm.dtype == np.int64 and enabled.dtype == bool
+        self.calls.append((list(target_torque_unm), list(enabled)))
+        self._fb.torque_limited[:] = [abs(t) > 5_000_000 for t in target_torque_unm]
+        return self._fb.torque_limited
+
+
+def test_the_feedback_goes_out_before_the_drives_bookkeeping(wire):
+    """TPDO2 first; the TPDO1/EMCY this SYNC causes after them; the plant sampled before the
+    commands are latched and applied."""
+    plant = SplitRecordingPlant()
+    emu = Emulator(wire.emu_bus, plant)
+    emu.start()
+    for node in (1, 2, 3, 4):
+        _sdo_write(wire, emu, node, 0x6060, 0, b"\x0a")
+        _sdo_write(wire, emu, node, 0x2100, 1, b"\x02\x00")  # RPDO watchdog: 2 SYNC
+    wire.send(0x000, b"\x01\x00")
+    for cw in (6, 7, 15):
+        for node in (1, 2, 3, 4):
+            wire.send(0x200 + node, cw.to_bytes(2, "little") + (0).to_bytes(4, "little"))
+        wire.send(0x080)
+    wire.drain(emu)
+    plant.calls.clear()
+    wire.send(0x203, (0x0F).to_bytes(2, "little") + (7_000_000).to_bytes(4, "little", signed=True))
+    wire.send(0x080)  # node 3: the internal limit bit changes (TPDO1); the others hold
+    frames = [m.arbitration_id for m in wire.drain(emu)]
+    assert plant.calls == ["sample", ([0, 0, 7_000_000, 0], [True, True, True, True])]
+    assert frames == [0x281, 0x282, 0x283, 0x284, 0x183]
+    wire.send(0x080)  # the 2nd SYNC without RPDO for nodes 1, 2, 4: watchdog faults, after the TPDO2
+    frames = [m.arbitration_id for m in wire.drain(emu)]
+    assert frames[:4] == [0x281, 0x282, 0x283, 0x284]
+    assert sorted(frames[4:]) == sorted([0x081, 0x181, 0x082, 0x182, 0x084, 0x184])
+    assert plant.calls[-1] == ([0, 0, 7_000_000, 0], [False, False, True, False])
+
+
+def test_the_fused_feedback_on_uvcan_sends_what_the_general_path_sends(uvcan_channel):
+    """On uvcan the emulator packs the default TPDO2 straight into its frames; the frames are
+    those of the general path (virtual bus), through remapping, NMT and saturation."""
+    from plant_emulator.drive.bench_plant import BenchPlant
+
+    def script():
+        yield [(0x600 + n, bytes((0x2F, 0x60, 0x60, 0, 10, 0, 0, 0))) for n in (1, 2, 3, 4)]
+        yield [(0x000, b"\x01\x00")]
+        for k in range(80):
+            frames = [(0x200 + n, struct.pack("<Hi", (6, 7, 15)[min(k, 2)], 30_000_000 * (-1) ** n))
+                      for n in (1, 2, 3, 4)]
+
+            if k == 20:  # node 2: TPDO2 velocity first (not the fused case), then back at 40
+                frames += _remap_frames(2, (0x606C0020, 0x60640020))
+            if k == 40:
+                frames += _remap_frames(2, (0x60640020, 0x606C0020))
+            if k == 30:
+                frames.append((0x000, b"\x02\x04"))  # node 4 stopped, started again at 35
+            if k == 35:
+                frames.append((0x000, b"\x01\x04"))
+            yield frames + [(0x080, b"")]
+
+    def run(emu_bus, peer_recv):
+        # joint 4 crosses the i32 range of 0x6064 (the drives saturate) after about 50 SYNC
+        near_limit = (2**31 - 1 - 800) / 1_280_000 * 2 * np.pi
+        plant = BenchPlant(1e-4, initial_q_rad=np.array([0.0, 1.0, -2.0, near_limit]))
+        emu = Emulator(emu_bus, plant)
+        emu.start()
+        fused = []
+        bookkeeping = emu._sync_bookkeeping  # white box: which SYNCs took the fused packing
+
+        def spy(*args):
+            fused.append(args[6])
+            return bookkeeping(*args)
+        emu._sync_bookkeeping = spy
+        out = []
+        for frames in script():
+            for cob_id, data in frames:
+                emu.handle(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+            out.append(peer_recv())
+        return out, sum(fused)
+
+    import uuid as _uuid
+    virtual = "fv" + _uuid.uuid4().hex[:8]
+    with can.Bus(interface="virtual", channel=virtual) as a, can.Bus(interface="virtual", channel=virtual) as b:
+        expected, _ = run(a, lambda: [(m.arbitration_id, bytes(m.data)) for m in iter(lambda: b.recv(0), None)])
+    with can.Bus(interface="uvcan", channel=uvcan_channel) as a, can.Bus(interface="uvcan", channel=uvcan_channel) as b:
+        got, fused = run(a, lambda: [(f[0], bytes(f[2])) for f in iter(lambda: b.recv_raw(0.01), None)])
+    assert got == expected
+    assert 20 < fused < 60  # the fused packing ran, and not while node 2 or 4 could not use it
+    last = {c: d for frames in got for c, d in frames if c == 0x284}
+    assert struct.unpack("<ii", last[0x284])[0] == 2**31 - 1
+
+
+def _remap_frames(node: int, entries: tuple[int, ...]) -> list[tuple[int, bytes]]:
+    def dl(index, sub, value, size):
+        return (0x600 + node, bytes(({1: 0x2F, 4: 0x23}[size], index & 0xFF, index >> 8, sub))
+                + value.to_bytes(4, "little"))
+    frames = [dl(0x1801, 1, 0xC0000280 + node, 4), dl(0x1A01, 0, 0, 1)]
+    frames += [dl(0x1A01, k, m, 4) for k, m in enumerate(entries, 1)]
+    return frames + [dl(0x1A01, 0, len(entries), 1), dl(0x1801, 1, 0x40000280 + node, 4)]
 
 
 def test_nmt_routing_and_unknown_frames_are_counted(wire):

@@ -66,15 +66,15 @@ def _shut_buses():
 
 
 class Rig:
-    """One real-time emulator, a fake clock, and a master made of frames."""
+    """One emulator (real time unless ``lockstep``), a fake clock, and a master made of frames."""
 
-    def __init__(self, plant, *, faults=None, **kw):
+    def __init__(self, plant, *, faults=None, lockstep=False, **kw):
         self.clock = FakeClock()
         self.bus = RecordingBus()
         _BUSES.append(self.bus)
         self.bus.clock = self.clock
         self.plant = plant
-        self.emu = Emulator(self.bus, plant, lockstep=False, clock=self.clock, cycle_period_s=PERIOD,
+        self.emu = Emulator(self.bus, plant, lockstep=lockstep, clock=self.clock, cycle_period_s=PERIOD,
                             faults=faults, **kw)
         self.emu.start()
         self.emu.service(0.0)
@@ -147,6 +147,59 @@ def test_plant_time_follows_the_clock_through_jitter_and_gaps():
     assert report.wall_since_first_sync_s == pytest.approx(wall)
     assert report.timing["sync_interval"]["n"] == report.syncs - 1
     assert report.timing["sync_interval"]["max"] == pytest.approx(7.3 * PERIOD * 1e6, rel=1e-6)
+
+
+def _robot_run(lockstep: bool, jitter_s: float, *, seed: int = 1, cycles: int = 400, **kw):
+    """A closed loop of frames on the robot plant: SYNC at k periods (+- jitter), RPDOs 30 us
+    later; returns the TPDO2 of each SYNC, the plant time just before each SYNC, the rig."""
+    from plant_emulator.plant import build_plant
+
+    plant = build_plant(None, "nominal", PERIOD, substeps=kw.pop("substeps", 1))
+    rig = Rig(plant, lockstep=lockstep, **kw)
+    for node in (1, 2, 3, 4):
+        rig.frame(0x600 + node, sdo.initiate_download_expedited(0x6060, 0, b"\x0a"))
+    rig.frame(0x000, b"\x01\x00")
+    rng = np.random.default_rng(seed)
+    start = rig.clock.t + 1e-3
+    feedback, before = [], []
+    for k in range(cycles):
+        rig.wait(start + k * PERIOD + jitter_s * rng.uniform(-1.0, 1.0) - rig.clock.t, step=5e-6)
+        before.append(plant.time_s)
+        mark = len(rig.bus.sent)
+        rig.frame(0x080)
+        feedback.append([(c, d) for _, c, d in rig.bus.sent[mark:] if 0x281 <= c <= 0x284])
+        rig.wait(3e-5, step=5e-6)
+        tq = int(8e6 * np.sin(k / 40.0))
+        for node in (1, 2, 3, 4):
+            cw = (0x06, 0x07, 0x0F)[min(k, 2)]
+            rig.frame(0x200 + node, struct.pack("<Hi", cw, tq if node % 2 else -tq))
+    return feedback, before, rig
+
+
+@pytest.mark.parametrize("jitter_s", [0.0, 8e-6])
+def test_a_sub_stepped_plant_steps_between_syncs_and_a_sync_on_time_sees_the_lock_step_plant(jitter_s):
+    """Real time, the plant stepped between SYNCs (advance_step_s): each step is integrated
+    before the SYNC it ends at, so the SYNC only latches the encoders; SYNCs within a few
+    microseconds of their time see the lock-step run exactly (one sub-step per period)."""
+    lock, _, _ = _robot_run(True, 0.0)
+    real, before, rig = _robot_run(False, jitter_s, advance_step_s=PERIOD)
+    assert real == lock
+    assert before[1:] == pytest.approx([k * PERIOD for k in range(1, len(before))], abs=1e-12)
+    report = rig.emu.report()
+    assert report.plant_advances >= len(before) - 2  # one step between each two SYNC
+
+
+def test_with_sub_steps_a_sync_integrates_at_most_one():
+    _, before, rig = _robot_run(False, 5e-6, advance_step_s=PERIOD / 4, substeps=4, cycles=200)
+    h = PERIOD / 4
+    for k, t in enumerate(before[1:], 1):
+        assert k * PERIOD - h - 1e-12 <= t <= k * PERIOD + 1e-12, k
+    assert rig.emu.report().plant_advances >= 3 * (len(before) - 2)
+
+
+def test_advance_step_is_checked():
+    with pytest.raises(ValueError, match="advance_step_s"):
+        Rig(bench_plant(), advance_step_s=2 * PERIOD)
 
 
 def test_without_sync_the_plant_integrates_on_its_own():

@@ -142,6 +142,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             emulator = Emulator(bus, plant, node_ids=node_ids, lockstep=lockstep,
                                 cycle_period_s=args.cycle_period_us * 1e-6,
+                                advance_step_s=(args.cycle_period_us * 1e-6 / args.substeps
+                                                if args.plant == "robot" else None),
                                 busy_poll_s=busy_us * 1e-6 if busy_us >= 0 else -1.0, faults=plan)
         except ValueError as exc:
             raise UserError(str(exc)) from exc
