@@ -57,6 +57,7 @@ class ControllerConfig:
     compensation_viscous: float
     compensation_smoothing_velocity: float
     torque_limit: float
+    following_error: float = 0.05
     path: str = ""
     sources: dict[str, str] = field(default_factory=dict, compare=False)
 
@@ -105,7 +106,7 @@ _SECTIONS: dict[str, tuple[str, ...]] = {
     "dcal": ("kp", "kv"),
     "edcal": ("kp0", "alpha_p", "delta_p", "kv0", "alpha_v", "delta_v"),
     "adaptation": ("gain", "initial"),
-    "limits": ("torque",),
+    "limits": ("torque", "following_error"),
 }
 
 
@@ -210,6 +211,7 @@ def config_from_dict(kind: str, data: dict[str, Any], origin: str = "<dict>", ov
         delta_p = num("edcal.delta_p", "pos", " (delta_p > 0 keeps the gain finite at e = 0, eq. 13a)")
         delta_v = num("edcal.delta_v", "pos", " (delta_v > 0 keeps the gain finite at r = 0, eq. 13b)")
     torque_limit = num("limits.torque", "pos")
+    following_error = num("limits.following_error", "pos")
 
     gain = raw["adaptation.gain"]
     K = _matrix2(gain)
@@ -249,6 +251,7 @@ def config_from_dict(kind: str, data: dict[str, Any], origin: str = "<dict>", ov
         compensation_viscous=comp_v,
         compensation_smoothing_velocity=comp_s,
         torque_limit=torque_limit,
+        following_error=following_error,
         path=origin,
         sources=sources,
     )

@@ -52,12 +52,14 @@ CP_TORQUE_LIMIT = 17
 CP_KP_FLOOR = 18  # kp0 delta_p^(alpha_p - 1): the gain for |e_i| <= delta_p (eq. 13a)
 CP_KV_FLOOR = 19
 CP_ADAPT = 20  # 1.0: integrate theta_hat this cycle; 0.0: hold it (feedback predicted, not measured)
-CP_SIZE = 21
+CP_FOLLOWING_ERROR = 21  # |e_i| beyond this [rad] is a following error (the command is zero)
+CP_SIZE = 22
 
 #: Status codes of :func:`control_step`.
 STEP_OK = 0
 STEP_BAD_FEEDBACK = 1  # a non-finite joint position or velocity: the command is zero
 STEP_BAD_COMMAND = 2  # the law produced a non-finite torque: the command is zero
+STEP_FOLLOWING_ERROR = 3  # a joint is further from its desired position than the limit: the command is zero
 
 
 def law_parameters(config) -> np.ndarray:
@@ -80,6 +82,7 @@ def law_parameters(config) -> np.ndarray:
     cp[CP_PROJECTION] = 1.0 if config.projection else 0.0
     cp[CP_TORQUE_LIMIT] = config.torque_limit
     cp[CP_ADAPT] = 1.0
+    cp[CP_FOLLOWING_ERROR] = config.following_error
     if config.kind == "edcal":
         cp[CP_KP_FLOOR] = config.kp0 * config.delta_p ** (config.alpha_p - 1.0)
         cp[CP_KV_FLOOR] = config.kv0 * config.delta_v ** (config.alpha_v - 1.0)
@@ -117,12 +120,15 @@ def control_step(cp, desired, k, q, q_dot, theta_hat, torque_out, records, ri):
     r = rec.r
     u = rec.torque_input
     finite = True
+    following = False
     e2 = 0.0
     for i in range(4):
         ei = d[D_QD + i] - q[i]
         ri_ = (d[D_QD_DOT + i] - q_dot[i]) + lam * ei
         if not (math.isfinite(ei) and math.isfinite(ri_)):
             finite = False
+        elif abs(ei) > cp[CP_FOLLOWING_ERROR]:
+            following = True
         e[i] = ei
         r[i] = ri_
         e2 += ei * ei
@@ -139,6 +145,14 @@ def control_step(cp, desired, k, q, q_dot, theta_hat, torque_out, records, ri):
             rec.torque[i] = 0.0
             u[i] = 0.0
         return STEP_BAD_FEEDBACK
+    if following:
+        # A joint this far from where it should be: the robot is not following (a collision,
+        # a wrong offset, a stall that let it run away). No torque; the caller stops.
+        for i in range(4):
+            torque_out[i] = 0.0
+            rec.torque[i] = 0.0
+            u[i] = 0.0
+        return STEP_FOLLOWING_ERROR
 
     sigma_e2 = cp[CP_SIGMA] * e2
     for i in range(4):

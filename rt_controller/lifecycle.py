@@ -204,7 +204,8 @@ class RunLifecycle:
             rep.track_wall_s = time.perf_counter() - t
             rep.phases.update(result.phase_cycles)
             rep.stop_reason = result.stop_reason
-            healthy = result.error is None and not result.stop_reason.startswith("feedback missing") and "non-finite" not in result.stop_reason
+            # a controlled stop (hold and ramp) only when the loop can still control the robot
+            healthy = result.error is None and not result.stop_reason.startswith(("feedback missing", "following error")) and "non-finite" not in result.stop_reason
             if result.error is not None:
                 rep.errors.append(str(result.error))
             if healthy:

@@ -60,6 +60,10 @@ def run_lockstep(
         post(ri)
         if status == laws.STEP_BAD_FEEDBACK:
             bad_feedback += 1
+        elif status == laws.STEP_FOLLOWING_ERROR:
+            reason = f"following error at cycle {k}: a joint is more than {controller.config.following_error} rad from its desired position"
+            k += 1
+            break
         if (k + 1) % progress_every == 0:
             if progress is not None:
                 progress(k + 1)

@@ -291,6 +291,12 @@ class RealtimeLoop:
                     if status == laws.STEP_BAD_COMMAND:
                         result.stop_reason = "the control law produced a non-finite torque"
                         return result
+                    if status == laws.STEP_FOLLOWING_ERROR:
+                        rec = records[ri]
+                        j = int(np.argmax(np.abs(rec["e"])))
+                        result.stop_reason = (f"following error: joint {j + 1} is {abs(rec['e'][j]):.4f} rad from its desired position "
+                                              f"(limit {ctrl.config.following_error} rad)")
+                        return result
                     per = t_sync - self._last_sync if self._last_sync else 0
                     self._last_sync = t_sync
                     stats.add(per, t_cmp - t_fb, t_fb - t_sync, t_cmd - t_sync)

@@ -130,6 +130,7 @@ def edited(**changes):
         ("dcal", {"adaptation__gain": [[1.0, 0.5], [0.0, 1.0]]}, r"must be symmetric"),
         ("dcal", {"adaptation__gain": [[1.0, 2.0], [2.0, 1.0]]}, r"must be positive definite \(eigenvalues \[-1\.0, 3\.0\]\)"),
         ("dcal", {"adaptation__gian": 1}, r"adaptation\.gian: unknown field; did you mean 'gain'\?"),
+        ("dcal", {"limits__following_error": 0.0}, r"limits\.following_error = 0\.0: must be positive"),
     ],
 )
 def test_configurations_that_break_the_stability_conditions_are_refused(kind, changes, message):
@@ -170,7 +171,7 @@ def test_a_non_finite_feedback_gives_a_zero_command():
 
 def test_a_saturated_command_keeps_its_direction():
     ctrl, traj = one_controller("pd")
-    q = traj.q[0] + np.array([0.3, -0.2, 0.1, 0.05])  # a huge error
+    q = traj.q[0] + np.array([0.04, -0.03, 0.02, 0.01])  # a large error, inside the following-error limit
     ctrl.update(0, q, np.zeros(4))
     rec = ctrl.records[0]
     assert np.max(np.abs(ctrl.torque)) == pytest.approx(127.0)

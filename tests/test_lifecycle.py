@@ -140,6 +140,24 @@ def test_a_drive_fault_stops_at_once_and_disables():
     assert rep.errors and hw.calls[-1] == "deactivate"
 
 
+def test_a_following_error_stops_at_once_without_a_ramp():
+    run, hw, life = setup()
+    calls = {"n": 0}
+
+    def on_cycle(due, ri):
+        calls["n"] += 1
+        if calls["n"] == 1000:  # something knocks the platform 2 cm sideways
+            hw.plant.state[0] += 0.02
+
+    life.loop.on_cycle = on_cycle
+    rep = life.run()
+    assert rep.stop_reason.startswith("following error: joint")
+    assert "limit 0.05 rad" in rep.stop_reason
+    assert "ramp" not in rep.phases
+    np.testing.assert_allclose(hw.last_written, 0.0)
+    assert hw.calls[-1] == "deactivate"
+
+
 class FakeClock:
     """A clock that moves 1 us per reading, plus jumps the test injects."""
 
