@@ -272,6 +272,8 @@ class Emulator:
         self.plant = plant
         self.clock = clock
         self.lockstep = lockstep
+        # a plant that can integrate the coming period ahead (lock-step only)
+        self._prepare = getattr(plant, "prepare", None) if lockstep else None
         self.recv_timeout_s = recv_timeout_s
         self.busy_poll_s = busy_poll_s
         self.faults = faults if faults else None
@@ -706,6 +708,12 @@ class Emulator:
             self._flush_injected(batch, acts, k, now)
         elif batch:
             self._transmit(batch)
+        if self._prepare is not None:
+            # lock-step: integrate the coming period now, while the controller computes, so
+            # the next SYNC only latches the encoders (bit-identical, see Plant.prepare)
+            t_prep = clock()
+            self._prepare()
+            plant_s += clock() - t_prep
         return plant_s
 
     def _sync_combined(self, node_indices: list[int], now: float, k: int) -> tuple[float, float]:

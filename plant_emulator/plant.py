@@ -40,7 +40,8 @@ ST_STARTED = 19  # 1.0 after the first SYNC
 ST_FAILED = 20  # 1.0 once the mechanism left the reachable workspace
 ST_CARRY = 21  # real time: wall time not yet integrated (less than one sub-step) [s]
 ST_SINCE_SAMPLE = 22  # real time: plant time integrated since the last encoder sample [s]
-ST_SIZE = 23
+ST_PREPARED = 23  # lock-step: 1.0 when the coming period is already integrated (prepare)
+ST_SIZE = 24
 
 # Layout of the drive-parameter array.
 DP_PERIOD = 0  # SYNC period [s]
@@ -189,7 +190,10 @@ def plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, 
     ok = True
     if state[ST_STARTED] != 0.0 and state[ST_FAILED] == 0.0:
         if elapsed <= 0.0:
-            ok = integrate(geo, pp, dp, state, period, work)
+            if state[ST_PREPARED] != 0.0:
+                state[ST_PREPARED] = 0.0  # integrated ahead by plant_prepare
+            else:
+                ok = integrate(geo, pp, dp, state, period, work)
             since = period
         else:
             ok = advance_realtime(geo, pp, dp, state, elapsed, work)
@@ -242,6 +246,18 @@ def plant_apply(dp, state, target_unm, enabled, directions, out_limited):
 
 
 @njit(cache=True)
+def plant_prepare(geo, pp, dp, state, work):
+    """Lock-step: integrate the coming period now, under the torque just applied, so that the
+    next SYNC only latches the encoders (the same operations in the same order as integrating
+    at that SYNC: the result is identical)."""
+    if state[ST_STARTED] == 0.0 or state[ST_FAILED] != 0.0 or state[ST_PREPARED] != 0.0:
+        return state[ST_FAILED] == 0.0
+    ok = integrate(geo, pp, dp, state, dp[DP_PERIOD], work)
+    state[ST_PREPARED] = 1.0
+    return ok
+
+
+@njit(cache=True)
 def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, prev_counts, out_pos, out_vel, out_torque, out_limited, work, elapsed, cpr):
     """One SYNC: :func:`plant_sample` then :func:`plant_apply`."""
     ok = plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, out_vel, out_torque, work, elapsed, cpr)
@@ -291,6 +307,11 @@ def plant_sample_packed(fbuf, ibuf, elapsed):
 def plant_apply_packed(fbuf, ibuf, out_limited, target_unm, enabled):
     """:func:`plant_apply` on the packed buffers of a :class:`Plant`."""
     plant_apply(fbuf[F_DP:F_STATE], fbuf[F_STATE:F_TORQUE], target_unm, enabled, ibuf[I_DIRECTIONS:I_PREV], out_limited)
+
+
+@njit(cache=True)
+def plant_prepare_packed(fbuf):
+    return plant_prepare(fbuf[F_GEO:F_PP], fbuf[F_PP:F_DP], fbuf[F_DP:F_STATE], fbuf[F_STATE:F_TORQUE], fbuf[F_WORK:F_CPR].reshape((14, 4)))
 
 
 @njit(cache=True)
@@ -397,6 +418,13 @@ class Plant:
         plant_apply_packed(self._f, self._i, self.feedback.torque_limited, target_torque_unm, enabled)
         return self.feedback.torque_limited
 
+    def prepare(self) -> None:
+        """Lock-step only: integrate the coming period now (after :meth:`apply`), so the next
+        ``sample()`` only latches the encoders. The result is bit-identical to integrating at
+        the SYNC; an emulator does it while it waits for the next SYNC."""
+        if not plant_prepare_packed(self._f):
+            self.ok = False
+
     @property
     def cycle_period_s(self) -> float:
         """The nominal SYNC period the plant was built for [s]."""
@@ -456,4 +484,6 @@ def warm_up(desc: RobotDescription) -> None:
     scratch.sync(zero, off, elapsed_s=1e-4)
     scratch.sample(1e-4)
     scratch.apply(zero, off)
+    scratch.prepare()
+    scratch.sample()
     scratch.advance(1e-4)

@@ -81,6 +81,7 @@ class CycleStats:
         self.compute_ns = np.zeros(self.capacity, dtype=np.int64)  # feedback complete -> command computed
         self.feedback_ns = np.zeros(self.capacity, dtype=np.int64)  # SYNC sent -> feedback complete
         self.command_ns = np.zeros(self.capacity, dtype=np.int64)  # SYNC sent -> command sent
+        self.busy_ns = np.zeros(self.capacity, dtype=np.int64)  # SYNC sent -> the cycle's work done
         self.n = 0
         self.cycles_due = 0  # deadlines that passed (run + missed)
         self.missed_deadlines = 0  # cycles that could not start on time and were skipped
@@ -89,13 +90,14 @@ class CycleStats:
         self.feedback_missing = 0
         self.max_consecutive_missing = 0
 
-    def add(self, period_ns: int, compute_ns: int, feedback_ns: int, command_ns: int) -> None:
+    def add(self, period_ns: int, compute_ns: int, feedback_ns: int, command_ns: int) -> int:
         i = self.n % self.capacity
         self.period_ns[i] = period_ns
         self.compute_ns[i] = compute_ns
         self.feedback_ns[i] = feedback_ns
         self.command_ns[i] = command_ns
         self.n += 1
+        return i
 
     @staticmethod
     def _percentiles(ns: np.ndarray) -> dict:
@@ -124,6 +126,7 @@ class CycleStats:
             "compute_us": self._percentiles(self.compute_ns[:m]),
             "feedback_latency_us": self._percentiles(self.feedback_ns[:m]),
             "latency_us": self._percentiles(self.command_ns[:m]),
+            "busy_us": self._percentiles(self.busy_ns[:m]),
         }
 
 
@@ -299,7 +302,7 @@ class RealtimeLoop:
                         return result
                     per = t_sync - self._last_sync if self._last_sync else 0
                     self._last_sync = t_sync
-                    stats.add(per, t_cmp - t_fb, t_fb - t_sync, t_cmd - t_sync)
+                    slot = stats.add(per, t_cmp - t_fb, t_fb - t_sync, t_cmd - t_sync)
                     stamp_timing(records, ri, due, due / self.rate_hz, per / 1e3, (t_cmp - t_fb) / 1e3, (t_cmd - t_sync) / 1e3)
                     if on_cycle is not None:
                         on_cycle(due, ri)
@@ -307,8 +310,9 @@ class RealtimeLoop:
                     k += 1
                     done += 1
                     result.cycles += 1
+                    end = clock()
+                    stats.busy_ns[slot] = end - t_sync
                     if realtime:
-                        end = clock()
                         if end > t0 + (due - first_due) * period:
                             stats.overruns += 1
                             if end - t_sync > 2 * period:

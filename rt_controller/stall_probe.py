@@ -60,8 +60,10 @@ def _virtual_loop_misses(starts_ns, gaps_ns, duration_ns, period_ns, work_ns):
     return due, missed, overruns
 
 
-def measure_floor(duration_s: float = 2.0, rate_hz: float = 10000.0, work_us: float = 30.0, gap_us: float = 10.0, cpu: int | None = None) -> dict:
-    """Probe the stalls for ``duration_s`` (pinned to ``cpu`` if given)."""
+def probe_gaps(duration_s: float, gap_us: float = 10.0, cpu: int | None = None, start_at_ns: int | None = None):
+    """Busy-loop on ``cpu`` for ``duration_s`` (from the monotonic time ``start_at_ns`` if
+    given, so probes in several processes cover the same interval). Returns (t0_ns, total_ns,
+    gap starts relative to t0 [ns], gap lengths [ns])."""
     previous = None
     if cpu is not None:
         previous = os.sched_getaffinity(0)
@@ -70,7 +72,10 @@ def measure_floor(duration_s: float = 2.0, rate_hz: float = 10000.0, work_us: fl
         except OSError:
             previous = None
     try:
-        clock = time.perf_counter_ns
+        clock = time.perf_counter_ns  # CLOCK_MONOTONIC: the same clock in every process
+        if start_at_ns is not None:
+            while clock() < start_at_ns:
+                pass
         gap_ns = int(gap_us * 1e3)
         starts = []
         lengths = []
@@ -89,16 +94,76 @@ def measure_floor(duration_s: float = 2.0, rate_hz: float = 10000.0, work_us: fl
     finally:
         if previous is not None:
             os.sched_setaffinity(0, previous)
-    s = np.array(starts, dtype=np.int64)
-    g = np.array(lengths, dtype=np.int64)
+    return t_start, total, np.array(starts, dtype=np.int64), np.array(lengths, dtype=np.int64)
+
+
+def union_of_gaps(traces) -> tuple[int, np.ndarray, np.ndarray]:
+    """Merge the gaps of several probes (t0, total, starts, lengths) on one time axis: the
+    intervals where at least one of the processes did not run."""
+    t0 = max(t for t, _, _, _ in traces)
+    end = min(t + total for t, total, _, _ in traces)
+    iv = []
+    for t, _, st, ln in traces:
+        a = st + (t - t0)
+        iv.extend(zip(a.tolist(), (a + ln).tolist()))
+    iv.sort()
+    merged = []
+    for a, b in iv:
+        if b <= 0 or a >= end - t0:
+            continue
+        a = max(a, 0)
+        if merged and a <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], b)
+        else:
+            merged.append([a, b])
+    s = np.array([m[0] for m in merged], dtype=np.int64)
+    g = np.array([m[1] - m[0] for m in merged], dtype=np.int64)
+    return end - t0, s, g
+
+
+def floor_from_gaps(total_ns: int, starts: np.ndarray, lengths: np.ndarray, rate_hz: float = 10000.0, work_us: float = 30.0) -> dict:
+    """The floor numbers of a gap trace for a virtual loop with ``work_us`` per cycle."""
     period = int(round(1e9 / rate_hz))
-    due, missed, overruns = _virtual_loop_misses(s, g, total, period, int(work_us * 1e3))
+    due, missed, overruns = _virtual_loop_misses(starts, lengths, total_ns, period, int(work_us * 1e3))
     return {
-        "duration_s": total / 1e9,
-        "stall_pct": 100.0 * float(g.sum()) / total,
-        "stalls_over_100us_per_s": float((g > 100_000).sum()) / (total / 1e9),
-        "longest_stall_us": float(g.max() / 1e3) if g.size else 0.0,
+        "duration_s": total_ns / 1e9,
+        "stall_pct": 100.0 * float(lengths.sum()) / total_ns,
+        "stalls_over_100us_per_s": float((lengths > 100_000).sum()) / (total_ns / 1e9),
+        "longest_stall_us": float(lengths.max() / 1e3) if lengths.size else 0.0,
         "deadline_miss_pct": 100.0 * (missed + overruns) / max(due, 1),
         "virtual_loop": {"rate_hz": rate_hz, "work_us": work_us, "cycles_due": int(due), "missed": int(missed), "overruns": int(overruns)},
-        "cpu": cpu,
     }
+
+
+def measure_floor(duration_s: float = 2.0, rate_hz: float = 10000.0, work_us: float = 30.0, gap_us: float = 10.0, cpu: int | None = None) -> dict:
+    """Probe the stalls of one CPU for ``duration_s`` and the misses of a ``work_us`` loop."""
+    _t0, total, s, g = probe_gaps(duration_s, gap_us, cpu)
+    out = floor_from_gaps(total, s, g, rate_hz, work_us)
+    out["cpu"] = cpu
+    return out
+
+
+def _probe_child(conn, duration_s, gap_us, cpu, start_at_ns):
+    t0, total, s, g = probe_gaps(duration_s, gap_us, cpu, start_at_ns)
+    conn.send((t0, total, s, g))
+    conn.close()
+
+
+def probe_cpus(cpus, duration_s: float = 2.0, gap_us: float = 10.0):
+    """Probe several CPUs at once (one process each, this one on ``cpus[0]``): the traces of
+    a loop spread over processes, which stalls when any of them does."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    start_at = time.perf_counter_ns() + int(1.5e9)  # time for the children to start
+    children = []
+    for cpu in cpus[1:]:
+        parent, child = ctx.Pipe(duplex=False)
+        p = ctx.Process(target=_probe_child, args=(child, duration_s, gap_us, cpu, start_at), daemon=True)
+        p.start()
+        children.append((p, parent))
+    traces = [probe_gaps(duration_s, gap_us, cpus[0], start_at)]
+    for p, parent in children:
+        traces.append(parent.recv())
+        p.join(10)
+    return traces

@@ -254,3 +254,24 @@ def test_each_joint_has_its_own_encoder_resolution():
     JointScaling.from_description(mixed).to_joint(fb.position_counts, fb.velocity_counts_per_s, q, q_dot)
     # the controller reads each joint back to within one count of that joint's encoder
     assert np.all(np.abs(q - q_true) <= 2 * np.pi / mixed.joint_counts_per_rev)
+
+
+def test_preparing_the_coming_period_changes_nothing():
+    """Lock-step: integrating a period right after the commands were applied (prepare) and
+    only latching at the next SYNC is the same as integrating at the SYNC, bit for bit."""
+    a, b = Plant(DESC), Plant(DESC)
+    rng = np.random.default_rng(4)
+    for _ in range(2000):
+        target = (rng.normal(size=4) * 2e6).astype(np.int64)
+        fa = a.sync(target, ON)
+        fb = b.sample()
+        np.testing.assert_array_equal(fb.position_counts, fa.position_counts)
+        np.testing.assert_array_equal(fb.velocity_counts_per_s, fa.velocity_counts_per_s)
+        b.apply(target, ON)
+        b.prepare()
+    fb = b.sample()
+    fa = a.sync(np.zeros(4, dtype=np.int64), ON)
+    np.testing.assert_array_equal(fb.position_counts, fa.position_counts)
+    # pose, velocities, lagged torque, I^2 t, time: everything but the command just applied
+    np.testing.assert_array_equal(a.state[:10], b.state[:10])
+    np.testing.assert_array_equal(a.state[14:20], b.state[14:20])
