@@ -206,3 +206,24 @@ def test_command_line_overrides_of_the_publisher_config():
     assert apply_publisher_arguments(base, p.parse_args([])) == base
     with pytest.raises(ConfigError, match="not a Zenoh endpoint"):
         apply_publisher_arguments(base, p.parse_args(["--telemetry-listen", "7461"]))
+
+
+def test_cycles_the_controller_skipped_are_not_counted_as_loss():
+    import numpy as np
+
+    from rt_controller.telemetry.wire import BatchHeader
+    from tools.rerun_bridge import LossAccounting
+
+    def header(seq, dropped=0):
+        return BatchHeader(version=1, header_size=64, schema_hash=0, run_id=1, batch_seq=seq, first_cycle=0, count=0, row_size=380, ring_dropped=dropped)
+
+    acc = LossAccounting()
+    acc.observe(header(0), np.array([0, 1, 2, 3]))
+    acc.observe(header(1), np.array([4, 5, 9, 10]))  # the loop skipped cycles 6..8 (overrun)
+    acc.observe(header(2), np.array([14, 15]))  # skipped 11..13
+    assert (acc.cycles_skipped, acc.cycles_missing, acc.lost) == (6, 0, False)
+    assert "6 cycles skipped by the controller" in acc.summary() and "nothing lost" in acc.summary()
+    acc.observe(header(4), np.array([30, 31]))  # batch 3 never arrived: its rows are lost
+    assert acc.batches_missing == 1 and acc.cycles_missing == 14 and acc.lost
+    acc.observe(header(5, dropped=2), np.array([32, 35]))  # the ring dropped 2 rows: 2 of the 2-cycle gap are loss
+    assert acc.cycles_missing == 16 and acc.cycles_skipped == 6

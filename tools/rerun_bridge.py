@@ -55,8 +55,9 @@ class LossAccounting:
     last_cycle: int | None = None
     batch_gaps: int = 0  # gap events in the batch sequence
     batches_missing: int = 0  # batches never received (incl. trailing ones known from the end header)
-    cycle_gaps: int = 0  # gap events in the cycle sequence
-    cycles_missing: int = 0  # cycles never received
+    cycle_gaps: int = 0  # gap events in the cycle sequence that are telemetry loss
+    cycles_missing: int = 0  # cycles published but never received
+    cycles_skipped: int = 0  # cycles the controller did not run (overrun policy "skip"): no row, no loss
     out_of_order: int = 0  # batches older than one already received (ignored)
     ring_dropped: int = 0  # rows the controller's ring dropped (from the batch headers)
     malformed: int = 0  # samples that were not valid batches
@@ -69,24 +70,34 @@ class LossAccounting:
         if self.last_batch_seq is not None and seq <= self.last_batch_seq:
             self.out_of_order += 1
             return False
+        contiguous = True
         if self.last_batch_seq is None:
             self.first_batch_seq = seq
         elif seq > self.last_batch_seq + 1:
+            contiguous = False
             self.batch_gaps += 1
             self.batches_missing += seq - self.last_batch_seq - 1
         self.last_batch_seq = seq
         self.batches += 1
         self.rows += len(cycles)
+        dropped_here = max(0, header.ring_dropped - self.ring_dropped)  # rows the ring lost since the last batch
         self.ring_dropped = max(self.ring_dropped, header.ring_dropped)
         if len(cycles):
+            # A gap in the cycle numbers is loss only where rows were published and not
+            # received (a gap across missing batches, rows the ring dropped); inside
+            # contiguous batches it is cycles the controller skipped after an overrun.
             steps = np.diff(cycles)
-            inner = steps[steps > 1]
+            inner = steps[steps > 1] - 1
             prev = self.last_cycle
-            if prev is not None and cycles[0] > prev + 1:
+            boundary = int(cycles[0] - prev - 1) if prev is not None and cycles[0] > prev + 1 else 0
+            lost = boundary if not contiguous else 0
+            skippable = (0 if not contiguous else boundary) + int(inner.sum())
+            from_drops = min(dropped_here, skippable)
+            lost += from_drops
+            if lost:
                 self.cycle_gaps += 1
-                self.cycles_missing += int(cycles[0] - prev - 1)
-            self.cycle_gaps += int(len(inner))
-            self.cycles_missing += int((inner - 1).sum())
+                self.cycles_missing += lost
+            self.cycles_skipped += skippable - from_drops
             if self.first_cycle is None:
                 self.first_cycle = int(cycles[0])
             self.last_cycle = int(cycles[-1])
@@ -122,7 +133,9 @@ class LossAccounting:
                 f"{self.ring_dropped} rows dropped at the controller's ring"
             )
         else:
-            parts.append("no gaps")
+            parts.append("nothing lost")
+        if self.cycles_skipped:
+            parts.append(f"{self.cycles_skipped} cycles skipped by the controller after overruns (not run, so not published)")
         if self.first_batch_seq:
             parts.append(f"joined late at batch {self.first_batch_seq}")
         if self.out_of_order or self.malformed or self.other_run:

@@ -25,6 +25,7 @@ from edcal.runs import write_json
 
 DEFAULT_RRD = "edcal-demo.rrd"
 DEMO_WATCHDOG_MS = 100.0
+DEMO_MAX_MISSING = 200  # cycles: 20 ms of predicted joints at 10 kHz before a controlled stop
 
 
 def register(sub) -> None:
@@ -42,6 +43,9 @@ def register(sub) -> None:
     p.add_argument("--json", metavar="PATH", help="write the results (the keys of `edcal run`) as JSON ('-' for stdout)")
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate (default: 10 kHz)")
     p.add_argument("--lockstep", action="store_true", help="run in lock-step instead of real time")
+    p.add_argument("--max-missing-feedback", type=int, default=DEMO_MAX_MISSING, metavar="N",
+                   help=f"stop after N cycles in a row without complete feedback (default {DEMO_MAX_MISSING}: this machine stalls a process "
+                        "for milliseconds at times; `edcal run` defaults to 10)")
     p.add_argument("--sync-watchdog-ms", type=positive_float, default=DEMO_WATCHDOG_MS, metavar="MS",
                    help=f"the drives fault after MS without a SYNC (default {DEMO_WATCHDOG_MS:g} ms: this shared machine stalls a process for tens "
                         "of ms at times; a drive ships with 10 periods, 1 ms)")
@@ -85,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
     run_argv = edcal_argv(
         "run", "--interface", "uvcan", "--channel", channel, "--controller", args.controller, "--scenario", args.scenario,
         "--duration", repr(args.duration), "--json", str(work / "run.json"), "--progress-lines",
-        "--telemetry-listen", endpoint, "--telemetry-robot", robot_name, "--sync-watchdog-ms", repr(args.sync_watchdog_ms), *common,
+        "--telemetry-listen", endpoint, "--telemetry-robot", robot_name, "--sync-watchdog-ms", repr(args.sync_watchdog_ms),
+        "--max-missing-feedback", str(args.max_missing_feedback), *common,
     )  # fmt: skip
     if args.controller_config:
         run_argv += ["--controller-config", args.controller_config]
