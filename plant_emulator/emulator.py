@@ -73,6 +73,7 @@ import can
 import numpy as np
 
 from drivers.cia402 import cob
+from drivers.cia402.emcy import EmcyCode
 from drivers.cia402.od import DriveDictionary
 from drivers.units import nm_to_micro_nm
 from drivers.uvcan import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, UVCanBus
@@ -272,6 +273,7 @@ class Emulator:
         self.plant = plant
         self.clock = clock
         self.lockstep = lockstep
+        self._limit_reported = False
         # a plant that can integrate the coming period ahead (lock-step only)
         self._prepare = getattr(plant, "prepare", None) if lockstep else None
         self.recv_timeout_s = recv_timeout_s
@@ -691,6 +693,12 @@ class Emulator:
                 cmd[i], enabled[i] = nodes[i].sync_command(now)
             t_apply = clock()
             lim = plant.apply(cmd, enabled).tolist()
+            if not self._limit_reported and getattr(plant, "failed", False):
+                # The mechanism reached the end of its travel (a leg stretched out or folded):
+                # on a real robot a hard stop; the drives fault with the profile's code.
+                self._limit_reported = True
+                for i in node_indices:
+                    nodes[i].inject_fault(EmcyCode.POSITION_LIMIT, "the mechanism reached the end of its travel")
             if self._lead_pending:
                 self._place_step_grid()
             plant_s += clock() - t_apply

@@ -13,11 +13,14 @@ still ahead and the skipped cycles are counted as missed (the trajectory index f
 so the robot stays on schedule); with ``catch_up`` it runs the late cycles back to back. A
 warning is printed at most once a second.
 
-Missing feedback (a lost TPDO, a late drive): the cycle goes on with the joints predicted from
-the last complete sample (q + q_dot * elapsed, q_dot held) and the adaptation held, and is
-counted; after ``max_missing_feedback`` cycles in a row the loop stops (a controlled stop by
-the caller). Using the stale positions instead would make the error grow with the desired
-trajectory and the command with it, a kick when the feedback returns.
+Missing feedback (a lost TPDO, a late drive): for up to ``PREDICTED_CYCLES`` cycles in a row
+the law runs on the joints predicted from the last complete sample (q + q_dot * elapsed, q_dot
+held) with the adaptation held; beyond that the loop stops computing from guesses and sends
+the last command decaying by ``HOLD_DECAY`` per cycle, so a long gap releases the robot
+smoothly instead of driving it open loop. Every such cycle is counted; after
+``max_missing_feedback`` in a row the loop stops (a controlled stop by the caller). Using the
+stale positions instead would make the error grow with the desired trajectory and the command
+with it, a kick when the feedback returns.
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ from drivers.cia402.errors import DriveError, FeedbackTimeout
 from rt_controller import laws
 
 POLICIES = ("skip", "catch_up")
+PREDICTED_CYCLES = 3  # missing-feedback cycles in a row computed from predicted joints
+HOLD_DECAY = 0.9  # then: the last command, times this per cycle
 
 
 @njit(cache=True)
@@ -222,6 +227,8 @@ class RealtimeLoop:
         q_dot_pred = np.zeros(4)
         t_last_ns = 0
         have_last = False
+        held = np.zeros(4)  # the last command sent
+        holding = False
         try:
             for phase in phases:
                 ctrl = phase.controller
@@ -258,6 +265,7 @@ class RealtimeLoop:
                             deadline = t0 + (due - first_due) * period
                     else:
                         t_sync = clock()
+                    holding = False
                     try:
                         q, q_dot = read()
                         if consecutive_missing and hold_adaptation is not None:
@@ -280,6 +288,7 @@ class RealtimeLoop:
                             q, q_dot = q_pred, q_dot_pred
                         else:
                             q, q_dot = hw.held()
+                        holding = consecutive_missing > PREDICTED_CYCLES
                         if hold_adaptation is not None:
                             hold_adaptation(True)
                     t_fb = clock()
@@ -287,6 +296,15 @@ class RealtimeLoop:
                     status = update(k, q, q_dot, ri)
                     if scale_of is not None:
                         scale_torque(torque, scale_of(k))
+                    if holding:
+                        # no feedback for a while: release the last command, do not drive on guesses
+                        held *= HOLD_DECAY
+                        torque[:] = held
+                        records[ri]["torque"] = held
+                        if status == laws.STEP_FOLLOWING_ERROR:
+                            status = laws.STEP_OK  # judged on a guess: wait for real feedback
+                    else:
+                        held[:] = torque
                     t_cmp = clock()
                     write(torque)
                     t_cmd = clock()

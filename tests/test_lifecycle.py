@@ -122,6 +122,32 @@ def test_an_occasional_lost_feedback_is_survived_and_counted():
     assert life.loop.stats.max_consecutive_missing == 2
 
 
+def test_a_longer_gap_in_the_feedback_releases_the_last_command():
+    from rt_controller.realtime import HOLD_DECAY, PREDICTED_CYCLES
+
+    run, hw, life = setup(max_missing_feedback=50)
+    gap = range(2000, 2020)
+    hw.fail_reads = set(gap)
+    sent = []
+    original = hw.write
+
+    def spy(t):
+        sent.append(np.array(t))
+        original(t)
+
+    hw.write = spy
+    rep = life.run()
+    assert rep.stop_reason == "completed"
+    first = 2000 - 1  # the loop's cycle index of read 2000 (read 0 sampled before enabling)
+    before = sent[first - 1]
+    # predicted cycles first, then the last command decaying geometrically
+    hold_start = first + PREDICTED_CYCLES
+    for j in range(1, 20 - PREDICTED_CYCLES):
+        np.testing.assert_allclose(sent[hold_start + j], sent[hold_start + j - 1] * HOLD_DECAY, rtol=1e-12)
+    assert np.linalg.norm(sent[first + 19]) < np.linalg.norm(before)
+    assert life.loop.stats.max_consecutive_missing == 20
+
+
 def test_feedback_missing_for_too_long_stops_without_a_ramp():
     run, hw, life = setup(max_missing_feedback=3)
     hw.fail_reads = {1500, 1501, 1502}

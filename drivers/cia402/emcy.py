@@ -23,6 +23,7 @@ class EmcyCode(IntEnum):
     RPDO_TIMEOUT = 0x8250
     VELOCITY_CONTROLLER = 0x8400  # overspeed
     SYNC_CONTROLLER = 0x8700  # SYNC lost
+    POSITION_LIMIT = 0x8612  # CiA 402: reference limit (the mechanism reached its end)
     EXTERNAL = 0x9000
 
 
@@ -36,6 +37,7 @@ MEANINGS: dict[int, str] = {
     EmcyCode.RPDO_TIMEOUT: "RPDO timeout: no valid RPDO within the watchdog SYNC periods",
     EmcyCode.VELOCITY_CONTROLLER: "velocity controller: overspeed",
     EmcyCode.SYNC_CONTROLLER: "sync controller: SYNC lost while the drive was enabled",
+    EmcyCode.POSITION_LIMIT: "reference limit: the mechanism reached the end of its travel",
     EmcyCode.EXTERNAL: "external error",
 }
 
