@@ -25,7 +25,7 @@ from edcal.runs import write_json
 
 DEFAULT_RRD = "edcal-demo.rrd"
 DEMO_WATCHDOG_MS = 100.0
-DEMO_MAX_MISSING = 200  # cycles: 20 ms of predicted joints at 10 kHz before a controlled stop
+DEMO_MAX_MISSING = 1000  # cycles: 100 ms (the demo's drive watchdog) without feedback before a stop
 
 
 def register(sub) -> None:
@@ -44,7 +44,7 @@ def register(sub) -> None:
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate (default: 10 kHz)")
     p.add_argument("--lockstep", action="store_true", help="run in lock-step instead of real time")
     p.add_argument("--max-missing-feedback", type=int, default=DEMO_MAX_MISSING, metavar="N",
-                   help=f"stop after N cycles in a row without complete feedback (default {DEMO_MAX_MISSING}: this machine stalls a process "
+                   help=f"stop after N cycles in a row without complete feedback (default {DEMO_MAX_MISSING}, 100 ms: this machine stalls a process "
                         "for milliseconds at times; `edcal run` defaults to 10)")
     p.add_argument("--sync-watchdog-ms", type=positive_float, default=DEMO_WATCHDOG_MS, metavar="MS",
                    help=f"the drives fault after MS without a SYNC (default {DEMO_WATCHDOG_MS:g} ms: this shared machine stalls a process for tens "
