@@ -176,7 +176,7 @@ def run_over_bus(
         "pid": os.getpid(),
     }
     if opts.realtime:
-        timing = life.loop.stats.summary(run.config.rate_hz, report.track_wall_s)
+        timing = life.loop.stats.summary(run.config.rate_hz, report.loop_wall_s)
         extra.update(timing)
         extra["rt_setup"] = rt.to_dict() if rt is not None else {}
         extra["master_counters"] = hw.counters()

@@ -62,6 +62,7 @@ class LifecycleReport:
     errors: list = field(default_factory=list)
     deactivated: bool = False
     track_wall_s: float = 0.0
+    loop_wall_s: float = 0.0  # every cycle the loop ran after enabling (approach, track, ramp)
     idle_feedback_missing: int = 0
 
 
@@ -202,6 +203,7 @@ class RunLifecycle:
             t = time.perf_counter()
             result = self.loop.run(phases, realtime=o.realtime)
             rep.track_wall_s = time.perf_counter() - t
+            rep.loop_wall_s = result.wall_s
             rep.phases.update(result.phase_cycles)
             rep.stop_reason = result.stop_reason
             # a controlled stop (hold and ramp) only when the loop can still control the robot
@@ -216,6 +218,7 @@ class RunLifecycle:
                 self.loop.stop_request = None
                 ramp = Phase("ramp", ctrl, n_ramp, torque_scale=lambda k, n=n_ramp: ramp_scale(k, n), metrics=np.zeros_like(ctrl.metrics))
                 r2 = self.loop.run([ramp], realtime=o.realtime)
+                rep.loop_wall_s += r2.wall_s
                 rep.phases.update({k: rep.phases.get(k, 0) + v for k, v in r2.phase_cycles.items()})
                 if r2.error is not None:
                     rep.errors.append(str(r2.error))

@@ -54,7 +54,7 @@ def _closed_loop(controller: str, duration: float, lockstep: bool, emu_cpu, ctl_
         argv += ["--cpu", str(emu_cpu)]
     emu = Child("emulator", argv, stdout=open(work / f"emu-{channel}.log", "w"), stderr=open(work / f"emu-{channel}.err", "w"))
     try:
-        return run_over_bus("uvcan", channel, controller, "nominal", duration, lockstep=lockstep, cpu=ctl_cpu, sync_watchdog_ms=100.0, options=LifecycleOptions(max_missing_feedback=300))
+        return run_over_bus("uvcan", channel, controller, "nominal", duration, lockstep=lockstep, cpu=ctl_cpu, sync_watchdog_ms=100.0, options=LifecycleOptions(max_missing_feedback=1000))
     finally:
         emu.stop()
 

@@ -162,7 +162,19 @@ def run(args: argparse.Namespace) -> int:
             for line in plan.describe():
                 print(f"emulate: will inject: {line}", file=sys.stderr, flush=True)
         try:
-            report = emulator.run(duration_s=args.duration, progress=progress)
+            # Real time: the garbage collector out of the SYNC path, as in the controller (a
+            # collection stalls the answer by hundreds of microseconds; reference counting
+            # frees what the cyclic path allocates).
+            import gc
+
+            if not lockstep:
+                gc.collect()
+                gc.freeze()
+                gc.disable()
+            try:
+                report = emulator.run(duration_s=args.duration, progress=progress)
+            finally:
+                gc.enable()
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
