@@ -24,24 +24,11 @@ from rt_controller.controller import Controller
 from rt_controller.telemetry.record import empty_records
 
 
-def stall_floor(seconds: float = 1.0, gap_us: float = 10.0) -> dict:
-    """Fraction of a busy loop's time lost in gaps longer than ``gap_us``, and gaps > 100 us/s."""
-    clock = time.perf_counter_ns
-    end = clock() + int(seconds * 1e9)
-    prev = clock()
-    lost = 0
-    long_gaps = 0
-    start = prev
-    while prev < end:
-        now = clock()
-        d = now - prev
-        if d > gap_us * 1e3:
-            lost += d
-            if d > 100e3:
-                long_gaps += 1
-        prev = now
-    total = prev - start
-    return {"stall_pct": 100.0 * lost / total, "stalls_over_100us_per_s": long_gaps / (total / 1e9)}
+def stall_floor(seconds: float = 1.0) -> dict:
+    """Fraction of a busy loop's time lost in gaps > 10 us, and gaps > 100 us per second."""
+    from rt_controller.stall_probe import measure_floor
+
+    return measure_floor(seconds)
 
 
 def percentiles(samples_ns: np.ndarray) -> dict:

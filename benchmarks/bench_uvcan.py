@@ -52,31 +52,9 @@ BUSY_POLL_US = {"block": 0, "busy": 200, "poll": 0}
 
 def stall_floor(seconds: float) -> dict:
     """Time a busy loop loses to the machine (preemption, hypervisor, interrupts)."""
-    clock = time.perf_counter_ns
-    start = prev = clock()
-    end = start + int(seconds * 1e9)
-    lost = 0
-    over_100us = 0
-    longest = 0
-    while True:
-        now = clock()
-        gap = now - prev
-        if gap > 10_000:
-            lost += gap
-            if gap > 100_000:
-                over_100us += 1
-            if gap > longest:
-                longest = gap
-        prev = now
-        if now >= end:
-            break
-    elapsed = (prev - start) / 1e9
-    return {
-        "seconds": round(elapsed, 3),
-        "lost_fraction_gaps_over_10us": lost / (prev - start),
-        "gaps_over_100us_per_s": over_100us / elapsed,
-        "longest_gap_us": longest / 1e3,
-    }
+    from rt_controller.stall_probe import busy_loop_floor
+
+    return busy_loop_floor(seconds)
 
 
 def percentiles(samples_ns) -> dict:

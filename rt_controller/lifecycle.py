@@ -21,7 +21,6 @@ watchdogs (no RPDO for 10 SYNC periods, no SYNC for 10 periods).
 
 from __future__ import annotations
 
-import math
 import signal
 import time
 from dataclasses import dataclass, field

@@ -25,7 +25,6 @@ with it, a kick when the feedback returns.
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from dataclasses import dataclass, field

@@ -143,6 +143,19 @@ def measure_floor(duration_s: float = 2.0, rate_hz: float = 10000.0, work_us: fl
     return out
 
 
+def busy_loop_floor(seconds: float, gap_us: float = 10.0) -> dict:
+    """The benchmarks' summary of a probe: the fraction of time lost in gaps longer than
+    ``gap_us``, gaps over 100 us per second, and the longest gap."""
+    _t0, total, _s, g = probe_gaps(seconds, gap_us)
+    elapsed = total / 1e9
+    return {
+        "seconds": round(elapsed, 3),
+        "lost_fraction_gaps_over_10us": float(g.sum()) / total if total else 0.0,
+        "gaps_over_100us_per_s": float((g > 100_000).sum()) / elapsed if elapsed else 0.0,
+        "longest_gap_us": float(g.max()) / 1e3 if g.size else 0.0,
+    }
+
+
 def _probe_child(conn, duration_s, gap_us, cpu, start_at_ns):
     t0, total, s, g = probe_gaps(duration_s, gap_us, cpu, start_at_ns)
     conn.send((t0, total, s, g))

@@ -33,6 +33,8 @@
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
 import uuid
 from pathlib import Path
 
@@ -42,7 +44,6 @@ from pathlib import Path
 # Subprocesses the tests start inherit both settings.
 os.environ.setdefault("NUMBA_BOUNDSCHECK", "1")
 os.environ.setdefault("NUMBA_CACHE_DIR", str(Path(__file__).resolve().parent.parent / ".numba_cache" / "boundscheck"))
-from pathlib import Path
 
 import pytest
 
@@ -102,3 +103,18 @@ def numba_kernels_compiled():
     scaling.to_wire(np.zeros(4), np.zeros(4, dtype=np.int64))
     scaling.to_joint(np.zeros(4, dtype=np.int64), np.zeros(4, dtype=np.int64), np.zeros(4), np.zeros(4))
     yield
+
+
+@pytest.fixture
+def processes():
+    """Every process a test starts, stopped by its own handle at the end (SIGTERM, then kill)."""
+    started: list[subprocess.Popen] = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()

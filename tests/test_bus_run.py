@@ -4,7 +4,6 @@ the in-process simulation exactly, and the life cycle stops safely whatever happ
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -17,21 +16,6 @@ from edcal.simulation import simulate
 
 def edcal(*args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "edcal", *args], **kw)
-
-
-@pytest.fixture
-def processes():
-    """Every process a test starts, stopped by its handle at the end."""
-    started: list[subprocess.Popen] = []
-    yield started
-    for p in started:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
 
 
 def start_emulator(processes, interface, channel, tmp_path, *extra):

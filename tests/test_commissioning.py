@@ -19,20 +19,6 @@ from dualv.description import default_description_path
 ENABLE_COMMANDS = {0x06, 0x07, 0x0F}  # shutdown, switch on, enable operation (CiA 402)
 
 
-@pytest.fixture
-def processes():
-    started: list[subprocess.Popen] = []
-    yield started
-    for p in started:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-
-
 def robot_standing_elsewhere(tmp_path: Path) -> Path:
     """The default robot, standing at (12 mm, -7 mm, 3 deg) instead of home."""
     text = default_description_path().read_text()

@@ -7,7 +7,6 @@ its own bus object on the same channel, as a separate program on a real bus woul
 
 from __future__ import annotations
 
-import struct
 import threading
 import time
 import uuid

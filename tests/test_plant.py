@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from dualv import kinematics as kin
 from dualv.description import load_description
 from dualv.trajectory import build_trajectory
 from plant_emulator import dynamics as dyn
@@ -63,6 +62,7 @@ def test_power_balance_dE_dt_equals_torque_times_joint_speed():
     e0 = p.energy()
     torque = np.zeros(4)
     q_prev = p.joint_positions()
+    applied_prev = np.zeros(4)  # the torque in force over the step that ends at this sample
     for k in range(5000):
         if k % 50 == 0:
             torque = rng.normal(size=4) * 2.0
@@ -70,8 +70,7 @@ def test_power_balance_dE_dt_equals_torque_times_joint_speed():
         applied = wire * 1e-6  # what the drive applies from this SYNC on
         p.sync(wire, ON)
         q = p.joint_positions()
-        if k > 0:
-            work += float(applied_prev @ (q - q_prev))  # constant torque over the step: W = Gamma . dq
+        work += float(applied_prev @ (q - q_prev))  # constant torque over the step: W = Gamma . dq
         q_prev = q
         applied_prev = applied
     gained = p.energy() - e0

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import struct
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Callable, Iterable
 
 import can
