@@ -76,7 +76,8 @@ from drivers.cia402 import cob
 from drivers.cia402.emcy import EmcyCode
 from drivers.cia402.od import DriveDictionary
 from drivers.units import nm_to_micro_nm
-from drivers.uvcan import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, UVCanBus
+from drivers.uvcan import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE
+from drivers.uvcan.wire import flags_of
 from plant_emulator.drive import DriveNode, NodeReport
 from plant_emulator.drive.ratings import rated_dictionary, ratings_of_plant
 from plant_emulator.faults import FaultPlan, SyncActions
@@ -184,6 +185,9 @@ class EmulatorReport:
     #: (plant.sample + plant.apply, or plant.sync), own (processing - plant).
     timing: dict = field(default_factory=dict)
     injections: list[dict] = field(default_factory=list)
+    #: With the timing of a physical bus (``edcal emulate --bus-timing``): what the modelled
+    #: wire carried (:meth:`drivers.timed_bus.TimedBus.timing_report`); None without.
+    bus_timing: dict | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -210,6 +214,8 @@ class EmulatorReport:
         if self.bus_dropped_received:
             lines.append(f"bus: {self.bus_dropped_received} frames for the emulator lost in its receive queue "
                          f"(it stalled), {self.bus_dropped_sent} copies refused by full peer queues")
+        if self.bus_timing:
+            lines.extend(_bus_timing_lines(self.bus_timing))
         lines.append(f"commands: {self.rpdo_held} SYNC with no new RPDO for an enabled drive (previous "
                      f"command held), {self.rpdo_overwritten} RPDO replaced before their SYNC")
         for name, label in (("sync_interval", "SYNC interval"), ("feedback", "SYNC -> feedback handed to the bus"),
@@ -313,7 +319,9 @@ class Emulator:
         # sending: frames of a SYNC are collected and go out together
         self._batch: list[tuple[int, bytes]] | None = None
         self._held: deque[tuple[float, list[tuple[int, bytes]]]] = deque()
-        self._uvcan = isinstance(bus, UVCanBus)
+        # The raw fast path (uvcan, or a bus in front of it such as drivers.timed_bus.TimedBus):
+        # frames as (id, flags, data), a cycle's frames in one send_many.
+        self._raw = all(callable(getattr(bus, name, None)) for name in ("recv_raw", "send_raw", "send_many"))
         self._msg_pool: list[can.Message] = []
         # real-time plant clock
         self._plant_started = False
@@ -391,7 +399,7 @@ class Emulator:
         self._next_progress = clock() + progress_interval_s
         if self.report_data.syncs >= self._max_syncs:
             self.request_stop(f"{max_syncs} SYNC served")
-        receive = self.bus.recv_raw if self._uvcan else self._receive_message
+        receive = self.bus.recv_raw if self._raw else self._receive_message
         dispatch = self._dispatch
         report = self.report_data
         busy = self.busy_poll_s
@@ -780,7 +788,7 @@ class Emulator:
         speed [counts/s] from which a node keeps its feedback for after its bookkeeping)``; else
         ``(indices, None, [], 0.0)``."""
         plan = (indices, None, [], 0.0)
-        if self._uvcan and indices:
+        if self._raw and indices:
             fast = [self.nodes[i].fast_sample for i in indices]
             if all(f is not None for f in fast):
                 packers, msgs = [], []
@@ -961,7 +969,7 @@ class Emulator:
         r = self.report_data
         bus = self.bus
         try:
-            if self._uvcan:
+            if self._raw:
                 if len(frames) == 1:
                     bus.send_raw(frames[0][0], frames[0][1])
                 else:
@@ -1013,10 +1021,35 @@ class Emulator:
                    "the encoders hold their last values")
         if getattr(self.plant, "failed", False) and warning not in r.warnings:
             r.warnings.append(warning)
-        if self._uvcan:
-            stats = self.bus.stats
+        stats = getattr(self.bus, "stats", None)
+        if stats is not None and hasattr(stats, "rx_dropped"):
             r.bus_dropped_received, r.bus_dropped_sent = stats.rx_dropped, stats.tx_dropped
+        timing = getattr(self.bus, "timing_report", None)
+        if callable(timing):
+            r.bus_timing = timing()
         return r
+
+
+def _bus_timing_lines(t: dict) -> list[str]:
+    """The modelled wire of ``--bus-timing``, for a person."""
+    rate = f"{t['bitrate'] / 1e6:g} Mbit/s" + (f", data phase {t['data_bitrate'] / 1e6:g} Mbit/s"
+                                              if t.get("data_bitrate") else "")
+    lines = [f"bus timing ({rate}): {t['frames']} frames crossed the wire, busy {t['busy_s']:.4f} s of "
+             f"{t['span_s']:.4f} s (load {t['load_pct']:.1f} %), at most {t['max_backlog']} frames waiting"]
+    for group, label in (("host", "host (controller) frames"), ("nodes", "drive frames")):
+        w = t["wait_us"].get(group)
+        if w and w["n"]:
+            lines.append(f"  {label} waited for the wire [us]: p50 {w['p50']:.0f}, p99 {w['p99']:.0f}, "
+                         f"max {w['max']:.0f} (n {w['n']})")
+    dropped = t.get("dropped", {})
+    if any(dropped.values()):
+        lines.append(f"  dropped because a transmit queue was full: {dropped.get('host', 0)} host frames "
+                     f"(queue {t['host_queue']}), {dropped.get('nodes', 0)} drive frames (queue {t['node_queue']} each)")
+    late = t.get("delivery_late_us", {})
+    if late.get("n"):
+        lines.append(f"  delivered after the modelled end of the frame by [us]: p50 {late['p50']:.0f}, "
+                     f"p99 {late['p99']:.0f}, max {late['max']:.0f} (the emulator's own delay)")
+    return lines
 
 
 def _packer(packers: list[tuple[Callable, bytearray, int]]) -> Callable[[list[int], list[int]], None]:
@@ -1040,11 +1073,4 @@ def _packer(packers: list[tuple[Callable, bytearray, int]]) -> Callable[[list[in
 
 def _frame_of(msg: can.Message) -> tuple[int, int, bytes | bytearray]:
     """(identifier, uvcan-style flags, data) of a python-can message."""
-    flags = 0
-    if msg.is_extended_id:
-        flags |= FLAG_EXTENDED
-    if msg.is_remote_frame:
-        flags |= FLAG_REMOTE
-    if msg.is_error_frame:
-        flags |= FLAG_ERROR
-    return msg.arbitration_id, flags, (msg.data if not msg.is_remote_frame else b"")
+    return msg.arbitration_id, flags_of(msg), (msg.data if not msg.is_remote_frame else b"")

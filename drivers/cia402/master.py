@@ -829,14 +829,4 @@ def _raw_to_message(cob_id: int, flags: int, data) -> can.Message:
     """A can.Message from a raw fast-path frame (uvcan FLAG_* bits)."""
     from drivers.uvcan import wire
 
-    return can.Message(
-        arbitration_id=cob_id,
-        data=bytes(data),
-        is_extended_id=bool(flags & wire.FLAG_EXTENDED),
-        is_remote_frame=bool(flags & wire.FLAG_REMOTE),
-        is_error_frame=bool(flags & wire.FLAG_ERROR),
-        is_fd=bool(flags & wire.FLAG_FD),
-        bitrate_switch=bool(flags & wire.FLAG_BRS),
-        error_state_indicator=bool(flags & wire.FLAG_ESI),
-        check=False,
-    )
+    return wire.raw_to_message(cob_id, flags, data)

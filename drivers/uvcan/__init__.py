@@ -4,7 +4,7 @@
 sends reaches every other node of that channel on this machine, with vcan semantics
 (own frames only with ``receive_own_messages=True``, CAN FD, receive timestamps, drops
 counted instead of blocking). No kernel module, no root, no network socket: AF_UNIX
-SOCK_SEQPACKET sockets in a per-user directory (see :mod:`drivers.uvcan.bus` for why).
+SOCK_STREAM sockets in a per-user directory (see :mod:`drivers.uvcan.bus` for why).
 
 Registered under python-can's ``can.interface`` entry point, so ``python -m can.logger
 -i uvcan -c vcan0`` and ``python -m can.viewer -i uvcan -c vcan0`` work too.

@@ -206,3 +206,42 @@ def _message_slots_known() -> bool:
 
 
 FAST_MESSAGE = _message_slots_known()
+
+
+def flags_of(msg) -> int:
+    """The ``FLAG_*`` bits of a :class:`can.Message` (no validation: see :func:`encode_message`)."""
+    flags = 0
+    if msg.is_extended_id:
+        flags |= FLAG_EXTENDED
+    if msg.is_remote_frame:
+        flags |= FLAG_REMOTE
+    if msg.is_error_frame:
+        flags |= FLAG_ERROR
+    if msg.is_fd:
+        flags |= FLAG_FD
+        if msg.bitrate_switch:
+            flags |= FLAG_BRS
+        if msg.error_state_indicator:
+            flags |= FLAG_ESI
+    return flags
+
+
+def raw_to_message(arbitration_id: int, flags: int, data, *, timestamp: float = 0.0, channel=None):
+    """A :class:`can.Message` from a raw fast-path frame (the inverse of :func:`flags_of`)."""
+    import can
+
+    extended, remote, error, fd, brs, esi = FLAG_BITS[flags & 0xFF]
+    return can.Message(
+        timestamp=timestamp,
+        arbitration_id=arbitration_id,
+        data=None if remote else bytes(data),
+        dlc=len(data) if remote else None,
+        is_extended_id=extended,
+        is_remote_frame=remote,
+        is_error_frame=error,
+        is_fd=fd,
+        bitrate_switch=brs,
+        error_state_indicator=esi,
+        channel=channel,
+        check=False,
+    )

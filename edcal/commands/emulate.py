@@ -19,6 +19,7 @@ LOCKSTEP_BUSY_POLL_US = 2000.0
 
 
 def register(subparsers) -> None:
+    from drivers.can_medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE
     from plant_emulator.faults import GRAMMAR
 
     p = subparsers.add_parser(
@@ -38,7 +39,9 @@ def register(subparsers) -> None:
                "  edcal emulate --interface uvcan --channel vcan0 --lockstep\n"
                "  edcal emulate --interface uvcan --channel vcan0 --cpu 1 --json report.json\n"
                "  edcal emulate --interface uvcan --channel vcan0 --lockstep --inject fault:node=2,at=1.5 \\\n"
-               "      --inject drop:dir=tx,p=0.01,ids=tpdo2 --seed 7",
+               "      --inject drop:dir=tx,p=0.01,ids=tpdo2 --seed 7\n"
+               "  edcal emulate --interface uvcan --channel vcan0 --cycle-period-us 2000 --bus-timing \\\n"
+               "      --bitrate 1000000    # the drives behind a 1 Mbit/s classic CAN bus",
         formatter_class=_Formatter)
     p.add_argument("--interface", required=True, help="python-can interface (socketcan, uvcan, virtual, ...)")
     p.add_argument("--channel", required=True, help="python-can channel (e.g. vcan0)")
@@ -69,6 +72,23 @@ def register(subparsers) -> None:
     p.add_argument("--json", metavar="PATH", default=None,
                    help="also write the end report as JSON to PATH ('-' for stdout)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    timing = p.add_argument_group(
+        "bus timing (real time only)",
+        "Give the bus the timing of a physical one: every frame occupies it for its worst-case "
+        "wire time, one at a time, the lowest identifier first when several wait (each drive and "
+        "the host queue their own frames in order); frames offered to a full transmit queue are "
+        "dropped and counted. The end report shows the load, how long frames waited and what was "
+        "dropped. Without it the virtual bus delivers every frame at once.")
+    timing.add_argument("--bus-timing", action="store_true",
+                        help="model the wire (see above); the controller sees what a real bus does to its loop")
+    timing.add_argument("--bitrate", type=int, default=1_000_000, metavar="BPS",
+                        help="nominal (arbitration) bit rate of the modelled bus")
+    timing.add_argument("--data-bitrate", type=int, default=None, metavar="BPS",
+                        help="CAN FD data-phase bit rate, for frames sent with bit-rate switching")
+    timing.add_argument("--host-queue", type=int, default=DEFAULT_HOST_QUEUE, metavar="N",
+                        help="frames the controller's interface queues (SocketCAN txqueuelen)")
+    timing.add_argument("--node-queue", type=int, default=DEFAULT_NODE_QUEUE, metavar="N",
+                        help="transmit buffers of each drive")
     p.set_defaults(func=run)
 
 
@@ -97,6 +117,35 @@ def _build_plant(args: argparse.Namespace, n: int):
     if args.robot is not None and not Path(args.robot).is_file():
         raise UserError(f"--robot {args.robot}: no such file")
     return build_plant(args.robot, args.scenario, period, substeps=args.substeps)
+
+
+def _bus_timing(args: argparse.Namespace):
+    """The modelled bus's bit timing, or None without ``--bus-timing`` (checked before anything opens)."""
+    from drivers.can_frames import BitTiming
+
+    if not args.bus_timing:
+        return None
+    if args.lockstep:
+        raise UserError("--bus-timing needs real time: in lock-step mode the plant's time moves per SYNC and "
+                        "no frame takes time; drop --lockstep (and run the controller without it)")
+    for name in ("host_queue", "node_queue"):
+        if getattr(args, name) < 1:
+            raise UserError(f"--{name.replace('_', '-')} must be at least 1 frame, got {getattr(args, name)}")
+    try:
+        return BitTiming(args.bitrate, args.data_bitrate)
+    except ValueError as exc:
+        raise UserError(f"--bitrate/--data-bitrate: {exc}") from None
+
+
+def _cycle_wire_text(timing, node_ids: list[int], period_us: int) -> str:
+    """What one SYNC cycle of these drives takes on the modelled wire, next to the period."""
+    from drivers.bus_budget import CycleConfig, plan_cycle
+
+    budget = plan_cycle(CycleConfig(rate_hz=1e6 / period_us, timing=timing, node_ids=tuple(node_ids)))
+    bus = budget.buses[0]
+    verdict = "fits" if budget.fits else "does NOT fit: frames will queue up and be dropped"
+    return (f"one cycle of classic frames takes {bus.cycle_time_s * 1e6:.0f} us of wire for a "
+            f"{period_us} us period ({verdict})")
 
 
 def _pin(cpu: int) -> None:
@@ -131,12 +180,17 @@ def run(args: argparse.Namespace) -> int:
     if len(set(node_ids)) != len(node_ids):
         raise UserError(f"--nodes: each node id once, got '{args.nodes}'")
     plan = FaultPlan.parse(args.inject, seed=args.seed, node_ids=node_ids)
+    timing = _bus_timing(args)
     if args.cpu is not None:
         _pin(args.cpu)
     lockstep = bool(args.lockstep)
     busy_us = args.busy_poll_us if args.busy_poll_us is not None else (LOCKSTEP_BUSY_POLL_US if lockstep else -1.0)
     plant = _build_plant(args, len(node_ids))
     bus = open_bus(args.interface, args.channel)
+    if timing is not None:
+        from drivers.timed_bus import TimedBus
+
+        bus = TimedBus(bus, timing, host_queue=args.host_queue, node_queue=args.node_queue)
     mode = "lock-step" if lockstep else "real time"
     try:
         try:
@@ -161,6 +215,9 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr, flush=True)
             for line in plan.describe():
                 print(f"emulate: will inject: {line}", file=sys.stderr, flush=True)
+            if timing is not None:
+                print(f"emulate: {bus.channel_info}; {_cycle_wire_text(timing, node_ids, args.cycle_period_us)}",
+                      file=sys.stderr, flush=True)
         try:
             # Real time: the garbage collector out of the SYNC path, as in the controller (a
             # collection stalls the answer by hundreds of microseconds; reference counting

@@ -1,0 +1,92 @@
+"""What a physical bus does to the loop: `edcal emulate --bus-timing` puts a modelled 1 Mbit/s
+classic CAN wire between the controller and the drives (drivers.timed_bus).
+
+One cycle (SYNC, four TPDO2, four RPDO1) takes 1055 us of worst-case wire at 1 Mbit/s
+(DESIGN section 4): 800 Hz fits and runs to the end, with the feedback never earlier than the
+595 us the SYNC and the four TPDO2 need; 1 kHz does not fit: the controller's lower identifiers
+win every arbitration, the drives' feedback never crosses, and the controller stops on missing
+feedback, with the drives disabled. The same run on a virtual bus without timing completes at
+1 kHz (tests/test_bus_run.py runs the controller over the bus)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+
+def start_emulator(processes, transport, tmp_path, period_us: int):
+    interface, channel = transport
+    report = tmp_path / "emulator.json"
+    p = subprocess.Popen([sys.executable, "-m", "edcal", "emulate", "--interface", interface, "--channel", channel,
+                          "--cycle-period-us", str(period_us), "--bus-timing", "--bitrate", "1000000",
+                          "--quiet", "--json", str(report)],
+                         stdout=subprocess.DEVNULL, stderr=open(tmp_path / "emulator.log", "w"))
+    processes.append(p)
+    return p, report
+
+
+def run_controller(transport, tmp_path, rate_hz: int, *extra: str) -> tuple[int, dict]:
+    interface, channel = transport
+    out = tmp_path / "run.json"
+    proc = subprocess.run([sys.executable, "-m", "edcal", "run", "--interface", interface, "--channel", channel,
+                           "--rate", str(rate_hz), "--duration", "0.5", "--no-telemetry", "--quiet",
+                           "--json", str(out), *extra],
+                          capture_output=True, text=True, timeout=120)
+    assert out.exists(), proc.stderr
+    return proc.returncode, json.loads(out.read_text())
+
+
+def stop(emulator, report_path) -> dict:
+    emulator.terminate()
+    emulator.wait(20)
+    return json.loads(report_path.read_text())
+
+
+def test_800_hz_fits_a_1_mbit_wire_and_the_feedback_waits_for_it(processes, can_transport, tmp_path):
+    emulator, report_path = start_emulator(processes, can_transport, tmp_path, 1250)
+    # generous against this machine's stalls: the point is the wire, not the host
+    rc, run = run_controller(can_transport, tmp_path, 800, "--max-missing-feedback", "50")
+    emu = stop(emulator, report_path)
+    assert rc == 0, run["stop_reason"]
+    assert run["stop_reason"] == "completed" and run["stable"] and run["drives_disabled"]
+    assert run["feedback_latency_us"]["p50"] >= 595.0  # SYNC 55 + 4 x TPDO2 135 bits at 1 Mbit/s
+    timing = emu["bus_timing"]
+    assert timing["bitrate"] == 1_000_000
+    assert timing["dropped"]["nodes"] == 0
+    assert timing["frames"] > 9 * 400  # the cyclic frames of the run, and the set-up's
+
+
+def test_1_khz_does_not_fit_the_feedback_never_crosses_and_the_controller_stops(processes, can_transport, tmp_path):
+    emulator, report_path = start_emulator(processes, can_transport, tmp_path, 1000)
+    rc, run = run_controller(can_transport, tmp_path, 1000)
+    emu = stop(emulator, report_path)
+    assert rc != 0
+    assert run["stop_reason"].startswith("feedback missing for 10 cycles in a row")
+    assert run["drives_disabled"]
+    timing = emu["bus_timing"]
+    assert timing["dropped"]["nodes"] > 0  # the drives' queues overflowed behind the host's frames
+    assert timing["wait_us"]["nodes"]["max"] > 1000.0
+
+
+def test_bus_timing_is_refused_in_lock_step_and_with_bad_rates(uvcan_channel):
+    for extra, message in ((["--lockstep"], "--bus-timing needs real time"),
+                           (["--bitrate", "0"], "nominal bit rate must be positive"),
+                           (["--data-bitrate", "500000"], "must be at least the nominal bit rate"),
+                           (["--host-queue", "0"], "--host-queue must be at least 1 frame")):
+        proc = subprocess.run([sys.executable, "-m", "edcal", "emulate", "--interface", "uvcan",
+                               "--channel", uvcan_channel, "--bus-timing", *extra],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, (extra, proc.stderr)
+        assert message in proc.stderr, (extra, proc.stderr)
+
+
+def test_the_start_line_says_whether_the_cycle_fits_the_wire(processes, uvcan_channel):
+    p = subprocess.Popen([sys.executable, "-m", "edcal", "emulate", "--interface", "uvcan", "--channel", uvcan_channel,
+                          "--cycle-period-us", "1250", "--bus-timing", "--duration", "0.3"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    processes.append(p)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    assert "one cycle of classic frames takes 1055 us of wire for a 1250 us period (fits)" in err
+    assert "bus timing (1 Mbit/s)" in out
