@@ -68,6 +68,9 @@ class MediumReport:
     data_bitrate: int | None
     #: frames that crossed the wire completely
     frames: int
+    #: frames offered in CAN FD format (of which with bit-rate switching)
+    fd_frames: int
+    brs_frames: int
     busy_s: float
     span_s: float
     #: busy time over the time from the first frame offered to the last time reached [%]
@@ -82,6 +85,8 @@ class MediumReport:
             "bitrate": self.bitrate,
             "data_bitrate": self.data_bitrate,
             "frames": self.frames,
+            "fd_frames": self.fd_frames,
+            "brs_frames": self.brs_frames,
             "busy_s": self.busy_s,
             "span_s": self.span_s,
             "load_pct": self.load_pct,
@@ -131,6 +136,8 @@ class CanMedium:
         self._first = None
         self._busy_s = 0.0
         self._frames = 0
+        self._fd_frames = 0
+        self._brs_frames = 0
         self._backlog = 0
         self._max_backlog = 0
         self._waits = {"host": np.zeros(_WAIT_BINS + 1, np.int64), "nodes": np.zeros(_WAIT_BINS + 1, np.int64)}
@@ -162,6 +169,10 @@ class CanMedium:
         if len(tx.fifo) >= tx.limit:
             tx.dropped += 1
             return False
+        if flags & FLAG_FD:
+            self._fd_frames += 1
+            if flags & FLAG_BRS:
+                self._brs_frames += 1
         if t_ready < self._reached:
             t_ready = self._reached
         if self._first is None:
@@ -245,6 +256,7 @@ class CanMedium:
         waits = {group: histogram_summary(hist, _WAIT_BIN_S, self._wait_max[group]) for group, hist in self._waits.items()}
         return MediumReport(
             bitrate=self.timing.bitrate, data_bitrate=self.timing.data_bitrate, frames=self._frames,
+            fd_frames=self._fd_frames, brs_frames=self._brs_frames,
             busy_s=self._busy_s, span_s=span, load_pct=100.0 * self._busy_s / span if span > 0 else 0.0,
             dropped=dropped, wait_us=waits, max_backlog=self._max_backlog)
 

@@ -90,6 +90,16 @@ def parse_groups(text: str | None, n_buses: int) -> list | None:
     return groups
 
 
+def pdo_format_of(bus_kwargs: dict | None) -> str:
+    """The frames of the cyclic exchange for these python-can options: CAN FD when the bus is
+    opened with ``fd``, with bit-rate switching when a data bit rate is given (what the bus
+    budget assumes, :func:`check_bus_budget`)."""
+    kw = bus_kwargs or {}
+    if not kw.get("fd"):
+        return "classic"
+    return "fd-brs" if kw.get("data_bitrate") else "fd"
+
+
 def _default_bus_kwargs(interface: str, realtime: bool) -> dict:
     # On the user-space bus, spin before sleeping in recv: a wake-up costs 10-76 us here,
     # the whole period is 100 us.
@@ -135,7 +145,7 @@ def run_over_bus(
     bus = buses if len(buses) > 1 else buses[0]
     periods = 10 if sync_watchdog_ms is None else max(1, int(round(sync_watchdog_ms * 1e-3 * run.config.rate_hz)))
     hw = CanHardware(bus, JointScaling.from_description(run.desc), run.config.rate_hz, lockstep=lockstep, sync_watchdog_periods=periods,
-                     discover_timeout_s=discover_timeout_s, groups=groups)
+                     discover_timeout_s=discover_timeout_s, groups=groups, pdo_format=pdo_format_of(kwargs))
     n_total = run.trajectory.n_samples
     every = max(1, int(run.config.rate_hz // 2)) if opts.realtime else 500
     commit = telemetry.commit if telemetry is not None else None

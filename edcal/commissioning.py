@@ -15,7 +15,7 @@ import numpy as np
 from dualv.description import load_description
 from drivers.cia402.errors import DriveError
 from drivers.cia402.master import open_bus
-from edcal.bus_run import _default_bus_kwargs
+from edcal.bus_run import _default_bus_kwargs, pdo_format_of
 from rt_controller.hardware.base import JointScaling
 from rt_controller.hardware.can import CanHardware
 from rt_controller.monitor import PoseMonitor
@@ -44,7 +44,8 @@ def run_torque_off(
     kwargs = _default_bus_kwargs(interface, True)
     kwargs.update(bus_kwargs or {})
     bus = open_bus(interface, channel, **kwargs)
-    hw = CanHardware(bus, JointScaling.from_description(desc), rate_hz, lockstep=False, torque_off=True, discover_timeout_s=discover_timeout_s)
+    hw = CanHardware(bus, JointScaling.from_description(desc), rate_hz, lockstep=False, torque_off=True, discover_timeout_s=discover_timeout_s,
+                     pdo_format=pdo_format_of(kwargs))
     every = max(1, int(rate_hz))
     commit = telemetry.commit if telemetry is not None else None
 

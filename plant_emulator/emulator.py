@@ -76,7 +76,7 @@ from drivers.cia402 import cob
 from drivers.cia402.emcy import EmcyCode
 from drivers.cia402.od import DriveDictionary
 from drivers.units import nm_to_micro_nm
-from drivers.uvcan import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE
+from drivers.uvcan import FLAG_BRS, FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
 from drivers.uvcan.wire import flags_of
 from plant_emulator.drive import DriveNode, NodeReport
 from plant_emulator.drive.ratings import rated_dictionary, ratings_of_plant
@@ -91,6 +91,9 @@ QUIET_BEFORE_SYNC = 0.05
 #: before the SYNCs, so the step up to a SYNC is integrated before the SYNC arrives.
 STEP_LEAD = 0.25
 _NOT_PLAIN = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
+_FD_BITS = FLAG_FD | FLAG_BRS
+#: Function codes of the transmit PDOs (TPDO1..4 = 0x180/0x280/0x380/0x480 + node id).
+_TPDO_FUNCTIONS = frozenset((0x180, 0x280, 0x380, 0x480))
 # Kinds of routed identifiers.
 _R_RPDO, _R_SYNC, _R_NMT, _R_SDO = range(4)
 
@@ -305,6 +308,8 @@ class Emulator:
         self.report_data.cycle_period_s = self.cycle_period_s
         self.poll_interval_s = poll_interval_s if lockstep else min(poll_interval_s, self.cycle_period_s)
         self._cmd = np.zeros(n, np.int64)
+        #: FD/BRS flags of the TPDOs: those of the last SYNC (see _set_pdo_format)
+        self._pdo_flags = 0
         self._enabled = np.zeros(n, bool)
         self._stop_requested = False
         self._stop_reason = ""
@@ -418,7 +423,7 @@ class Emulator:
                 if frame is not None:
                     cob_id, flags, data = frame
                     route = self._route.get(cob_id)
-                    if route is not None and not flags and self._rx_plain:
+                    if route is not None and not flags & _NOT_PLAIN and self._rx_plain:
                         # the cyclic cases of _dispatch, inlined
                         kind = route[0]
                         if kind == _R_RPDO:
@@ -426,6 +431,8 @@ class Emulator:
                             route[1].on_rpdo(route[2], data, now)
                         elif kind == _R_SYNC and not data:
                             report.frames_received += 1
+                            if flags & _FD_BITS != self._pdo_flags:
+                                self._set_pdo_format(flags)
                             self._on_sync(route[1], now)
                         else:
                             dispatch(cob_id, flags, data, now)
@@ -509,6 +516,8 @@ class Emulator:
                     route[1].on_rpdo(route[2], data, now)
                     return
                 if kind == _R_SYNC:
+                    if flags & _FD_BITS != self._pdo_flags:
+                        self._set_pdo_format(flags)
                     if len(data) != 0:
                         # CiA 301: SYNC is empty unless a SYNC counter (0x1019) is configured;
                         # this drive has none.
@@ -777,6 +786,13 @@ class Emulator:
             self._transmit(batch)
         return clock(), plant_s
 
+    def _set_pdo_format(self, sync_flags: int) -> None:
+        """The drives answer in the format of the SYNC: CAN FD (with bit-rate switching) when the
+        master sends its SYNC so, as drives on a CAN FD bus are configured to. Only the TPDOs
+        change; EMCY, SDO and heartbeats stay classic."""
+        self._pdo_flags = sync_flags & _FD_BITS
+        self._sample_plan = None
+
     def _invalidate_sample_plan(self) -> None:
         """A node's early TPDOs changed (PDO mapping, NMT state): rebuild the fused plan."""
         self._sample_plan = None
@@ -795,7 +811,8 @@ class Emulator:
                 for i, (cob_id, codec, _) in zip(indices, fast):
                     buf = bytearray(codec.size)
                     packers.append((codec.pack_into, buf, i))
-                    msg = can.Message(arbitration_id=cob_id, data=buf, is_extended_id=False)
+                    msg = can.Message(arbitration_id=cob_id, data=buf, is_extended_id=False,
+                                      is_fd=bool(self._pdo_flags & FLAG_FD), bitrate_switch=bool(self._pdo_flags & FLAG_BRS))
                     msg.data = buf  # the frame's data is this buffer, repacked at each SYNC
                     msgs.append(msg)
                 plan = (indices, _packer(packers), msgs, min(f[2] for f in fast))
@@ -968,10 +985,13 @@ class Emulator:
             return
         r = self.report_data
         bus = self.bus
+        fd_flags = bool(self._pdo_flags)
+        brs = bool(self._pdo_flags & FLAG_BRS)
         try:
             if self._raw:
                 if len(frames) == 1:
-                    bus.send_raw(frames[0][0], frames[0][1])
+                    cob_id = frames[0][0]
+                    bus.send_raw(cob_id, frames[0][1], self._pdo_flags if (cob_id & 0x780) in _TPDO_FUNCTIONS else 0)
                 else:
                     pool = self._msg_pool
                     while len(pool) < len(frames):
@@ -981,6 +1001,9 @@ class Emulator:
                         m.arbitration_id = cob_id
                         m.data = data
                         m.dlc = len(data)
+                        fd = fd_flags and (cob_id & 0x780) in _TPDO_FUNCTIONS
+                        m.is_fd = fd
+                        m.bitrate_switch = fd and brs
                     bus.send_many(msgs)
                 r.frames_sent += len(frames)
                 return
@@ -989,7 +1012,9 @@ class Emulator:
             return
         for cob_id, data in frames:
             try:
-                bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+                fd = fd_flags and (cob_id & 0x780) in _TPDO_FUNCTIONS
+                bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False, is_fd=fd,
+                                     bitrate_switch=fd and brs))
                 r.frames_sent += 1
             except can.CanError:
                 r.send_failures += 1
@@ -1034,7 +1059,8 @@ def _bus_timing_lines(t: dict) -> list[str]:
     """The modelled wire of ``--bus-timing``, for a person."""
     rate = f"{t['bitrate'] / 1e6:g} Mbit/s" + (f", data phase {t['data_bitrate'] / 1e6:g} Mbit/s"
                                               if t.get("data_bitrate") else "")
-    lines = [f"bus timing ({rate}): {t['frames']} frames crossed the wire, busy {t['busy_s']:.4f} s of "
+    fd = f" ({t['fd_frames']} offered in CAN FD, {t['brs_frames']} with BRS)" if t.get("fd_frames") else ""
+    lines = [f"bus timing ({rate}): {t['frames']} frames crossed the wire{fd}, busy {t['busy_s']:.4f} s of "
              f"{t['span_s']:.4f} s (load {t['load_pct']:.1f} %), at most {t['max_backlog']} frames waiting"]
     for group, label in (("host", "host (controller) frames"), ("nodes", "drive frames")):
         w = t["wait_us"].get(group)

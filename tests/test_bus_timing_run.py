@@ -69,6 +69,29 @@ def test_1_khz_does_not_fit_the_feedback_never_crosses_and_the_controller_stops(
     assert timing["wait_us"]["nodes"]["max"] > 1000.0
 
 
+def test_2_khz_fits_one_can_fd_bus_with_bit_rate_switching(processes, can_transport, tmp_path):
+    """At 1 Mbit/s nominal and 8 Mbit/s data one cycle takes 413 us in CAN FD frames with BRS
+    (1055 us in classic ones): `edcal run --fd --data-bitrate` sends its SYNC and RPDOs so, the
+    drives answer in kind, and 2 kHz runs to the end on one bus."""
+    interface, channel = can_transport
+    report = tmp_path / "emulator.json"
+    emulator = subprocess.Popen([sys.executable, "-m", "edcal", "emulate", "--interface", interface, "--channel", channel,
+                                 "--cycle-period-us", "500", "--bus-timing", "--bitrate", "1000000",
+                                 "--data-bitrate", "8000000", "--quiet", "--json", str(report)],
+                                stdout=subprocess.DEVNULL, stderr=open(tmp_path / "emulator.log", "w"))
+    processes.append(emulator)
+    rc, run = run_controller(can_transport, tmp_path, 2000, "--fd", "--data-bitrate", "8000000",
+                             "--max-missing-feedback", "50")
+    emu = stop(emulator, report)
+    assert rc == 0, run["stop_reason"]
+    assert run["stop_reason"] == "completed" and run["drives_disabled"]
+    # SYNC (38.1 us) and four TPDO2 (48.1 us each) with BRS
+    assert run["feedback_latency_us"]["p50"] >= 230.0
+    timing = emu["bus_timing"]
+    assert timing["brs_frames"] > 9 * 900  # the cyclic frames, both ways, in CAN FD with BRS
+    assert timing["dropped"]["nodes"] == 0
+
+
 def test_bus_timing_is_refused_in_lock_step_and_with_bad_rates(uvcan_channel):
     for extra, message in ((["--lockstep"], "--bus-timing needs real time"),
                            (["--bitrate", "0"], "nominal bit rate must be positive"),
@@ -88,5 +111,5 @@ def test_the_start_line_says_whether_the_cycle_fits_the_wire(processes, uvcan_ch
     processes.append(p)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 0, err
-    assert "one cycle of classic frames takes 1055 us of wire for a 1250 us period (fits)" in err
+    assert "one cycle takes 1055 us in classic frames (fits) for a 1250 us period" in err
     assert "bus timing (1 Mbit/s)" in out

@@ -400,3 +400,41 @@ def test_bad_traffic_across_processes_is_counted_in_the_end_report(emulator_proc
     assert nodes[2]["traffic"]["rpdo_wrong_length"] == 6
     assert nodes[1]["traffic"]["sdo_malformed"] == 6
     assert report["unknown_id"] >= 6
+
+
+def test_the_cyclic_exchange_in_can_fd_with_bit_rate_switching(emulator_process):
+    """``pdo_format="fd-brs"`` (``edcal run --fd --data-bitrate``): SYNC and RPDOs go out as CAN FD
+    frames with BRS, the drives answer their TPDOs in the format of the SYNC, SDO stays classic."""
+    interface, channel, start, _ = emulator_process
+    with can.Bus(interface=interface, channel=channel, fd=True) as bus, \
+            can.Bus(interface=interface, channel=channel, fd=True) as sniffer:
+        master = Cia402Master(bus, feedback_timeout_s=2.0, heartbeat_timeout_factor=10.0, sdo_timeout_s=2.0,
+                              pdo_format="fd-brs")
+        proc = start()
+        assert sorted(master.discover(20.0)) == [1, 2, 3, 4]
+        master.configure()
+        master.start()
+        master.enable()
+        for _ in range(50):
+            master.read()
+            master.write(np.array([100_000, 0, 0, 0], np.int64))
+        moved = master.position_counts.copy()
+        master.disable()
+        master.stop()
+        _stop(proc)
+        seen: dict[str, set] = {"sync": set(), "rpdo1": set(), "tpdo2": set(), "sdo": set()}
+        while (msg := sniffer.recv(0.05)) is not None:
+            kind = {0x080: "sync", 0x200: "rpdo1", 0x280: "tpdo2", 0x600: "sdo", 0x580: "sdo"}.get(
+                msg.arbitration_id if msg.arbitration_id == 0x080 else msg.arbitration_id & 0x780)
+            if kind:
+                seen[kind].add((msg.is_fd, msg.bitrate_switch))
+    assert moved[0] > 0
+    assert seen["sync"] == {(True, True)} and seen["rpdo1"] == {(True, True)}
+    assert seen["tpdo2"] == {(True, True)}
+    assert seen["sdo"] == {(False, False)}
+
+
+def test_an_unknown_pdo_format_is_refused():
+    with can.Bus(interface="virtual", channel="pdo-format-" + uuid.uuid4().hex[:6]) as bus:
+        with pytest.raises(ValueError, match="classic, fd, fd-brs"):
+            Cia402Master(bus, pdo_format="fdbrs")

@@ -56,9 +56,15 @@ from drivers.cia402.setup import DriveSetup
 from drivers.cia402.statemachine import Command, State, Status, decode_state
 from drivers.cia402.statemachine import state_name as cia402_state_name
 from drivers.units import nm_to_micro_nm
+from drivers.uvcan import wire
 
 # Kinds of received identifiers in the routing table.
 _UNKNOWN, _FEEDBACK, _STATUS, _EMCY, _HEARTBEAT, _SDO, _OWN = range(7)
+#: Raw-frame flag bits that make a frame something other than a plain data frame (FD and BRS
+#: do not: a CAN FD data frame is one).
+_NOT_PLAIN = wire.FLAG_EXTENDED | wire.FLAG_REMOTE | wire.FLAG_ERROR
+#: The frame formats of the cyclic exchange, and their raw-frame flags.
+PDO_FORMATS = {"classic": 0, "fd": wire.FLAG_FD, "fd-brs": wire.FLAG_FD | wire.FLAG_BRS}
 
 
 class NodesMissing(ConfigurationMismatch):
@@ -119,8 +125,16 @@ class Cia402Master:
     def __init__(self, bus: can.BusABC, node_ids: Iterable[int] = (1, 2, 3, 4), *,
                  setup: DriveSetup | None = None, eds_path: str | None = None,
                  sdo_timeout_s: float = 0.5, feedback_timeout_s: float = 0.1,
-                 heartbeat_timeout_factor: float = 3.0, clock: Callable[[], float] = time.monotonic):
+                 heartbeat_timeout_factor: float = 3.0, clock: Callable[[], float] = time.monotonic,
+                 pdo_format: str = "classic"):
+        if pdo_format not in PDO_FORMATS:
+            raise ValueError(f"pdo_format must be one of {', '.join(PDO_FORMATS)}, not {pdo_format!r}")
         self.bus = bus
+        #: The frames of the cyclic exchange (SYNC, RPDOs): classic CAN, CAN FD, or CAN FD with
+        #: bit-rate switching. Feedback is accepted in any of them; SDO and NMT stay classic
+        #: (valid on every bus, and not on the cyclic path).
+        self.pdo_format = pdo_format
+        self._pdo_flags = PDO_FORMATS[pdo_format]
         self.node_ids = tuple(cob.check_node_id(n) for n in node_ids)
         self.setup = setup or DriveSetup()
         self.od = {n: DriveDictionary.from_eds(eds_path, n) for n in self.node_ids}
@@ -165,7 +179,9 @@ class Cia402Master:
                                   np.int64)
         torque_entry = od0.entry(*cmd[1])
         self._torque_range = torque_entry.natural_range()
-        self._sync_msg = can.Message(arbitration_id=cob.SYNC, data=b"", is_extended_id=False)
+        fd, brs = pdo_format != "classic", pdo_format == "fd-brs"
+        self._sync_msg = can.Message(arbitration_id=cob.SYNC, data=b"", is_extended_id=False, is_fd=fd,
+                                     bitrate_switch=brs)
         # A bus with a raw fast path (uvcan: recv_raw / send_raw / send_many) saves building
         # a can.Message per frame on the 10 kHz path; any other python-can bus uses the
         # standard calls. Frames that are not this cycle's feedback still go through
@@ -174,7 +190,7 @@ class Cia402Master:
         self._deadline = 0.0
         self._rpdo_msgs = [
             can.Message(arbitration_id=cob.rpdo(self.setup.command_rpdo, nid),
-                        data=bytes(self._command.size), is_extended_id=False)
+                        data=bytes(self._command.size), is_extended_id=False, is_fd=fd, bitrate_switch=brs)
             for nid in self.node_ids]
         self._kind = [_UNKNOWN] * 0x800
         self._node = [0] * 0x800
@@ -586,7 +602,7 @@ class Cia402Master:
                 frame = recv_raw(0.0)
                 while frame is not None:
                     cob_id, flags, data = frame
-                    if flags == 0 and cob_id < 0x800 and kind_of[cob_id] == _FEEDBACK:
+                    if not flags & _NOT_PLAIN and cob_id < 0x800 and kind_of[cob_id] == _FEEDBACK:
                         if len(data) != size:
                             counters.wrong_length += 1
                         else:
@@ -594,7 +610,7 @@ class Cia402Master:
                     else:
                         self._dispatch(_raw_to_message(cob_id, flags, data))
                     frame = recv_raw(0.0)
-                self.bus.send_raw(cob.SYNC, b"")
+                self.bus.send_raw(cob.SYNC, b"", self._pdo_flags)
             else:
                 msg = self._recv(0.0)
                 while msg is not None:
@@ -638,7 +654,7 @@ class Cia402Master:
                 continue
             if raw:
                 cob_id, flags, data = got
-                plain = flags == 0
+                plain = not flags & _NOT_PLAIN
             else:
                 cob_id, data = got.arbitration_id, got.data
                 plain = not (got.is_remote_frame or got.is_extended_id or got.is_error_frame)
@@ -827,6 +843,4 @@ def open_bus(interface: str, channel: str, **kwargs) -> can.BusABC:
 
 def _raw_to_message(cob_id: int, flags: int, data) -> can.Message:
     """A can.Message from a raw fast-path frame (uvcan FLAG_* bits)."""
-    from drivers.uvcan import wire
-
     return wire.raw_to_message(cob_id, flags, data)

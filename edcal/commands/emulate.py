@@ -138,14 +138,18 @@ def _bus_timing(args: argparse.Namespace):
 
 
 def _cycle_wire_text(timing, node_ids: list[int], period_us: int) -> str:
-    """What one SYNC cycle of these drives takes on the modelled wire, next to the period."""
+    """What one SYNC cycle of these drives takes on the modelled wire, next to the period: in
+    classic frames and, with a data bit rate, in CAN FD frames with bit-rate switching (the
+    master's frames decide which; the drives answer in the format of its SYNC)."""
     from drivers.bus_budget import CycleConfig, plan_cycle
 
-    budget = plan_cycle(CycleConfig(rate_hz=1e6 / period_us, timing=timing, node_ids=tuple(node_ids)))
-    bus = budget.buses[0]
-    verdict = "fits" if budget.fits else "does NOT fit: frames will queue up and be dropped"
-    return (f"one cycle of classic frames takes {bus.cycle_time_s * 1e6:.0f} us of wire for a "
-            f"{period_us} us period ({verdict})")
+    formats = [("classic frames", False)] + ([("CAN FD frames with BRS", True)] if timing.data_bitrate else [])
+    parts = []
+    for label, fd in formats:
+        budget = plan_cycle(CycleConfig(rate_hz=1e6 / period_us, timing=timing, node_ids=tuple(node_ids), fd=fd, brs=fd))
+        verdict = "fits" if budget.fits else "does NOT fit: frames will queue up and be dropped"
+        parts.append(f"{budget.buses[0].cycle_time_s * 1e6:.0f} us in {label} ({verdict})")
+    return "one cycle takes " + ", ".join(parts) + f" for a {period_us} us period"
 
 
 def _pin(cpu: int) -> None:
@@ -186,7 +190,9 @@ def run(args: argparse.Namespace) -> int:
     lockstep = bool(args.lockstep)
     busy_us = args.busy_poll_us if args.busy_poll_us is not None else (LOCKSTEP_BUSY_POLL_US if lockstep else -1.0)
     plant = _build_plant(args, len(node_ids))
-    bus = open_bus(args.interface, args.channel)
+    # SocketCAN delivers CAN FD frames only to sockets that ask for them; a master may send its
+    # SYNC and RPDOs as FD frames (edcal run --fd), and the drives answer in kind.
+    bus = open_bus(args.interface, args.channel, **({"fd": True} if args.interface == "socketcan" else {}))
     if timing is not None:
         from drivers.timed_bus import TimedBus
 

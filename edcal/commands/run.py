@@ -34,7 +34,10 @@ def register(sub) -> None:
     bus = p.add_argument_group("physical bus")
     bus.add_argument("--bitrate", type=int, metavar="BPS", help="nominal bit rate (passed to python-can; for SocketCAN read from the link if omitted)")
     bus.add_argument("--data-bitrate", type=int, metavar="BPS", help="CAN FD data-phase bit rate (bit-rate switching)")
-    bus.add_argument("--fd", action="store_true", help="CAN FD frames")
+    bus.add_argument("--fd", action="store_true",
+                     help="CAN FD: SYNC and RPDOs go out as CAN FD frames, with bit-rate switching when "
+                          "--data-bitrate is given (the drives must send their TPDOs in CAN FD too; the "
+                          "emulated ones answer in the format of the SYNC); SDO and NMT stay classic")
     bus.add_argument("--force", action="store_true", help="run even if the bus budget says the rate does not fit (overruns will be counted)")
     p.add_argument("--controller", choices=CONTROLLERS, default="edcal", help="control law (default: edcal)")
     p.add_argument("--scenario", choices=("nominal", "payload"), default="nominal", help="what the robot carries (reported lumped values)")

@@ -37,11 +37,13 @@ class CanHardware(HardwareInterface):
         sync_watchdog_periods: int = 10,
         torque_off: bool = False,
         groups=None,
+        pdo_format: str = "classic",
     ):
         """``bus``: one python-can bus, or a list of them with ``groups`` (the node ids on
         each, default: the joints split evenly in order). ``torque_off``: commissioning; the
         drives are configured and started but never enabled, and no command frame (RPDO) is
-        ever sent: only SYNC, to read the encoders."""
+        ever sent: only SYNC, to read the encoders. ``pdo_format``: the frames of the cyclic
+        exchange, ``classic``, ``fd`` or ``fd-brs`` (CAN FD with bit-rate switching)."""
         buses = list(bus) if isinstance(bus, (list, tuple)) else [bus]
         node_ids = tuple(node_ids)
         if groups is None:
@@ -63,7 +65,8 @@ class CanHardware(HardwareInterface):
             # deadline of about a period with enter_cyclic() once the drives are enabled.
             feedback_timeout_s = 1.0 if lockstep else 0.5
         self.slow_feedback_timeout_s = feedback_timeout_s
-        self.masters = [Cia402Master(b, g, setup=self.setup, feedback_timeout_s=feedback_timeout_s) for b, g in zip(buses, groups)]
+        self.masters = [Cia402Master(b, g, setup=self.setup, feedback_timeout_s=feedback_timeout_s, pdo_format=pdo_format)
+                        for b, g in zip(buses, groups)]
         self.master = self.masters[0]
         self.groups = groups
         # joint j <- (master, index in that master's arrays)
