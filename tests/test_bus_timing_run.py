@@ -97,7 +97,7 @@ def test_2_khz_fits_one_can_fd_bus_with_bit_rate_switching(processes, can_transp
 
 def test_bus_timing_is_refused_in_lock_step_and_with_bad_rates(uvcan_channel):
     for extra, message in ((["--lockstep"], "--bus-timing needs real time"),
-                           (["--bitrate", "0"], "nominal bit rate must be positive"),
+                           (["--bitrate", "0"], "is not a positive whole number of bit/s"),
                            (["--data-bitrate", "500000"], "must be at least the nominal bit rate"),
                            (["--host-queue", "0"], "--host-queue must be at least 1 frame")):
         proc = subprocess.run([sys.executable, "-m", "edcal", "emulate", "--interface", "uvcan",

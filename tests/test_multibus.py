@@ -20,10 +20,11 @@ CPR = 1_280_000
 
 
 @pytest.fixture
-def two_buses(uvcan_dir, tmp_path):
-    """Two uvcan channels, each with an emulator (bench plant) for half of the drives."""
+def two_buses(uvcan_dir, tmp_path, processes):
+    """Two uvcan channels, each with an emulator (bench plant) for half of the drives (stopped by
+    the ``processes`` fixture)."""
     channels = ["a" + uuid.uuid4().hex[:6], "b" + uuid.uuid4().hex[:6]]
-    procs = []
+    procs = processes
     reports = []
     for channel, nodes in zip(channels, ("1,2", "3,4")):
         report = tmp_path / f"{channel}.json"
@@ -36,14 +37,6 @@ def two_buses(uvcan_dir, tmp_path):
     yield buses, procs, reports
     for b in buses:
         b.shutdown()
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
 
 
 def test_four_drives_on_two_buses(two_buses):

@@ -20,6 +20,7 @@ LOCKSTEP_BUSY_POLL_US = 2000.0
 
 def register(subparsers) -> None:
     from drivers.can_medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE
+    from edcal.commands.bus_budget import parse_bitrate
     from plant_emulator.faults import GRAMMAR
 
     p = subparsers.add_parser(
@@ -81,10 +82,10 @@ def register(subparsers) -> None:
         "dropped. Without it the virtual bus delivers every frame at once.")
     timing.add_argument("--bus-timing", action="store_true",
                         help="model the wire (see above); the controller sees what a real bus does to its loop")
-    timing.add_argument("--bitrate", type=int, default=1_000_000, metavar="BPS",
+    timing.add_argument("--bitrate", type=parse_bitrate, default=1_000_000, metavar="BPS",
                         help="nominal (arbitration) bit rate of the modelled bus")
-    timing.add_argument("--data-bitrate", type=int, default=None, metavar="BPS",
-                        help="CAN FD data-phase bit rate, for frames sent with bit-rate switching")
+    timing.add_argument("--data-bitrate", type=parse_bitrate, default=None, metavar="BPS",
+                        help="CAN FD data-phase bit rate, for frames sent with bit-rate switching (8M, 5000000)")
     timing.add_argument("--host-queue", type=int, default=DEFAULT_HOST_QUEUE, metavar="N",
                         help="frames the controller's interface queues (SocketCAN txqueuelen)")
     timing.add_argument("--node-queue", type=int, default=DEFAULT_NODE_QUEUE, metavar="N",

@@ -15,6 +15,8 @@ from rt_controller.realtime import POLICIES
 
 
 def register(sub) -> None:
+    from edcal.commands.bus_budget import parse_bitrate
+
     p = sub.add_parser(
         "run",
         help="run a controller against CiA 402 drives on a CAN bus (emulated or real)",
@@ -32,8 +34,8 @@ def register(sub) -> None:
                                      "(e.g. can0,can1); default: python-can's configuration (CAN_CHANNEL)")
     p.add_argument("--groups", metavar="N,N/N,N", help="node ids on each channel, in the order of --channel (default: the drives split evenly in order, e.g. 1,2/3,4)")
     bus = p.add_argument_group("physical bus")
-    bus.add_argument("--bitrate", type=int, metavar="BPS", help="nominal bit rate (passed to python-can; for SocketCAN read from the link if omitted)")
-    bus.add_argument("--data-bitrate", type=int, metavar="BPS", help="CAN FD data-phase bit rate (bit-rate switching)")
+    bus.add_argument("--bitrate", type=parse_bitrate, metavar="BPS", help="nominal bit rate (passed to python-can; for SocketCAN read from the link if omitted)")
+    bus.add_argument("--data-bitrate", type=parse_bitrate, metavar="BPS", help="CAN FD data-phase bit rate (bit-rate switching)")
     bus.add_argument("--fd", action="store_true",
                      help="CAN FD: SYNC and RPDOs go out as CAN FD frames, with bit-rate switching when "
                           "--data-bitrate is given (the drives must send their TPDOs in CAN FD too; the "
