@@ -163,3 +163,21 @@ def test_a_500_hz_cycle_fits_with_room_and_nothing_waits_long():
     assert r.dropped == {"host": 0, "nodes": 0}
     assert feedback_done == pytest.approx([595 * US] * 50)
     assert r.load_pct == pytest.approx(100 * 1055 / 2000, rel=0.01)
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_one_cycle_on_the_modelled_wire_takes_what_the_bus_budget_says(fd):
+    """The emulator's wire and `edcal bus-budget` agree on a cycle: the same frame lengths."""
+    from drivers.bus_budget import CycleConfig, plan_cycle
+
+    timing = BitTiming(1_000_000, 8_000_000)
+    flags = FLAG_FD | FLAG_BRS if fd else 0
+    m = CanMedium(timing)
+    m.offer(0.0, "host", 0x080, flags, 0, None, group="host")
+    for node in (1, 2, 3, 4):
+        m.offer(0.0, f"node {node}", 0x280 + node, flags, 8, None)
+        m.offer(0.0, "host", 0x200 + node, flags, 6, None, group="host")
+    m.advance(1.0)
+    budget = plan_cycle(CycleConfig(rate_hz=100.0, timing=timing, fd=fd, brs=fd))
+    assert m.report().busy_s == pytest.approx(budget.buses[0].cycle_time_s, rel=1e-12)
+    assert m.done[-1][0] == pytest.approx(budget.buses[0].cycle_time_s, rel=1e-12)  # back to back, no idle
