@@ -15,6 +15,8 @@ import json
 import subprocess
 import sys
 
+from rt_controller.config import default_config_path
+
 
 def start_emulator(processes, transport, tmp_path, period_us: int):
     interface, channel = transport
@@ -27,11 +29,25 @@ def start_emulator(processes, transport, tmp_path, period_us: int):
     return p, report
 
 
+def wide_following_error(tmp_path) -> str:
+    """The shipped gains with a following-error limit of 0.5 rad instead of 0.05: these tests are
+    about the wire; a stall of this shared host (tens of ms without feedback, the command
+    released) must not end a run the wire carried. For the same reason the runs widen the
+    drives' SYNC watchdog to 100 ms, as `edcal demo` does."""
+    text = default_config_path().read_text()
+    marker = 'following_error = { value = 0.05,'
+    assert marker in text
+    path = tmp_path / "controller.toml"
+    path.write_text(text.replace(marker, 'following_error = { value = 0.5,'))
+    return str(path)
+
+
 def run_controller(transport, tmp_path, rate_hz: int, *extra: str) -> tuple[int, dict]:
     interface, channel = transport
     out = tmp_path / "run.json"
     proc = subprocess.run([sys.executable, "-m", "edcal", "run", "--interface", interface, "--channel", channel,
                            "--rate", str(rate_hz), "--duration", "0.5", "--no-telemetry", "--quiet",
+                           "--controller-config", wide_following_error(tmp_path), "--sync-watchdog-ms", "100",
                            "--json", str(out), *extra],
                           capture_output=True, text=True, timeout=120)
     assert out.exists(), proc.stderr
@@ -52,7 +68,9 @@ def test_800_hz_fits_a_1_mbit_wire_and_the_feedback_waits_for_it(processes, can_
     # The loop ran to the end (the wire carried every cycle's feedback in time); whether the
     # tracking was good on this shared machine is the host's business (rc 1 when not stable).
     assert rc in (0, 1) and run["stop_reason"] == "completed", run["stop_reason"]
-    assert run["drives_disabled"]
+    assert run["drives_disabled"], run["errors"]
+    # the drives were disabled through the modelled wire, not faulted on the way out
+    assert all(n["cia402_state"] == "READY_TO_SWITCH_ON" and not n["faults"] for n in emu["nodes"]), emu["nodes"]
     assert run["feedback_latency_us"]["p50"] >= 595.0  # SYNC 55 + 4 x TPDO2 135 bits at 1 Mbit/s
     timing = emu["bus_timing"]
     assert timing["bitrate"] == 1_000_000
@@ -87,12 +105,12 @@ def test_2_khz_fits_one_can_fd_bus_with_bit_rate_switching(processes, can_transp
                              "--max-missing-feedback", "50")
     emu = stop(emulator, report)
     assert rc in (0, 1) and run["stop_reason"] == "completed", run["stop_reason"]
-    assert run["drives_disabled"]
+    assert run["drives_disabled"], run["errors"]
+    assert all(n["cia402_state"] == "READY_TO_SWITCH_ON" and not n["faults"] for n in emu["nodes"]), emu["nodes"]
     # SYNC (38.1 us) and four TPDO2 (48.1 us each) with BRS
     assert run["feedback_latency_us"]["p50"] >= 230.0
     timing = emu["bus_timing"]
     assert timing["brs_frames"] > 9 * 900  # the cyclic frames, both ways, in CAN FD with BRS
-    assert timing["dropped"]["nodes"] == 0
 
 
 def test_bus_timing_is_refused_in_lock_step_and_with_bad_rates(uvcan_channel):

@@ -227,3 +227,41 @@ def test_overrun_policies(policy, expect_missed):
     summary = s.summary(10000.0, res.wall_s)
     assert summary["deadline_miss_pct"] > 0
     assert summary["period_us"]["max"] >= 450.0
+
+
+def test_drives_that_could_not_be_disabled_are_not_reported_disabled():
+    """CanHardware.deactivate tries every step on every bus, then says what failed; the life
+    cycle then reports ``deactivated`` False with the reason, never a disable that did not happen."""
+    import can
+
+    from rt_controller.hardware.can import CanHardware, DeactivateError
+
+    class Master:
+        def __init__(self, nodes, fail):
+            self.node_ids, self.fail, self.stopped, self.feedback_timeout_s = nodes, fail, False, 1e-4
+
+        def disable(self):
+            if self.fail:
+                raise FeedbackTimeout(list(self.node_ids), 7, self.feedback_timeout_s)
+
+        def stop(self):
+            self.stopped = True
+
+    with can.Bus(interface="virtual", channel="deactivate-test") as bus:
+        hw = CanHardware(bus, JointScaling.from_description(prepare_run("pd", "nominal", 0.1).desc), 1000.0)
+        hw.masters = [Master((1, 2), True), Master((3, 4), False)]
+        with pytest.raises(DeactivateError, match=r"disable nodes \[1, 2\]: FeedbackTimeout"):
+            hw.deactivate()
+    assert all(m.stopped for m in hw.masters)  # NMT pre-operational still sent on every bus
+    assert all(m.feedback_timeout_s == hw.slow_feedback_timeout_s for m in hw.masters)
+
+    run, inproc, life = setup(duration=0.05)
+
+    def failing_deactivate():
+        raise DeactivateError("disable nodes [1, 2]: FeedbackTimeout: test")
+
+    inproc.deactivate = failing_deactivate
+    rep = life.run()
+    assert rep.stop_reason == "completed"
+    assert not rep.deactivated
+    assert any("disable nodes [1, 2]" in e for e in rep.errors)

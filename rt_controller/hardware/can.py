@@ -23,6 +23,10 @@ from drivers.cia402.setup import DriveSetup
 from rt_controller.hardware.base import HardwareInterface, JointScaling
 
 
+class DeactivateError(DriveError):
+    """The drives could not all be confirmed disabled at the end of a run."""
+
+
 class CanHardware(HardwareInterface):
     def __init__(
         self,
@@ -109,21 +113,35 @@ class CanHardware(HardwareInterface):
         self.active = True
 
     def deactivate(self) -> None:
-        """Zero torque, then disable; best effort on a failing bus (the drives' own watchdogs
-        fault them if the bus is gone)."""
+        """Zero torque, disable, NMT pre-operational, on every bus; best effort on a failing bus
+        (the drives' own watchdogs fault them if the bus is gone).
+
+        :raises DeactivateError: when a drive could not be confirmed disabled or stopped (after
+            trying every step on every bus), so the caller never reports drives disabled that
+            are not.
+        """
         self.active = False
+        # The disable steps cycle back to back, not on the control period: on a physical bus
+        # the SYNC then waits behind the RPDOs just sent, longer than a period's deadline
+        # (1055 us for a 1250 us period at 800 Hz on 1 Mbit/s classic CAN).
+        self.enter_cyclic(self.slow_feedback_timeout_s)
+        failures = []
         for m in self.masters:
             if not self.torque_off:
                 try:
-                    m.torque_unm[:] = 0
-                    m.write()
+                    # disable() zeroes the torque and sends it with each step's controlword; no
+                    # extra write first: with the last cycle's RPDOs still queued it would put 13
+                    # frames in a SocketCAN queue of 10 (txqueuelen), and the SYNC among the lost
                     m.disable()
-                except DriveError:
-                    pass
+                except DriveError as exc:
+                    failures.append(f"disable nodes {list(m.node_ids)}: {type(exc).__name__}: {exc}")
             try:
                 m.stop()
-            except DriveError:
-                pass
+            except DriveError as exc:
+                failures.append(f"NMT pre-operational for nodes {list(m.node_ids)}: {type(exc).__name__}: {exc}")
+        if failures:
+            raise DeactivateError("; ".join(failures) + " (a drive still enabled faults on leaving NMT "
+                                  "OPERATIONAL or by its SYNC watchdog)")
 
     # -- cyclic ---------------------------------------------------------------------------
     def trigger(self) -> None:
