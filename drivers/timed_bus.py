@@ -193,11 +193,13 @@ class TimedBus(BusABC):
             if wait < _SPIN_BELOW_S:
                 now = clock()
                 continue
-            # nothing due for a while: sleep on the virtual bus (a frame wakes us)
+            # nothing due for a while: sleep on the virtual bus (a frame wakes us), for ever
+            # when nothing is on the wire and no deadline was given
+            sleep = None if wait == float("inf") else wait - 1e-3
             if self._raw:
-                frame = self.inner.recv_raw(wait - 1e-3)
+                frame = self.inner.recv_raw(sleep)
             else:
-                msg = self.inner.recv(timeout=wait - 1e-3)
+                msg = self.inner.recv(timeout=sleep)
                 frame = None if msg is None else (msg.arbitration_id, flags_of(msg),
                                                   b"" if msg.is_remote_frame else msg.data)
             now = clock()

@@ -117,3 +117,26 @@ def test_over_uvcan_the_feedback_never_arrives_before_the_wire_could_carry_it(uv
         report = drives.timing_report()
         assert report["frames"] == 100
         assert report["delivery_late_us"]["n"] == 100
+
+
+def test_a_blocking_receive_waits_for_the_next_frame_and_its_wire_time(request):
+    """``recv(timeout=None)`` on an idle bus sleeps until a frame comes, then holds it for its
+    wire time (real clock, python-can's virtual bus: the generic path)."""
+    import threading
+
+    channel = f"timed-block-{request.node.name}"
+    with can.Bus(interface="virtual", channel=channel) as host, \
+            TimedBus(can.Bus(interface="virtual", channel=channel), BitTiming(125_000)) as drives:
+        sent_at = []
+
+        def later():
+            time.sleep(0.05)
+            sent_at.append(time.monotonic())
+            host.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+
+        t = threading.Thread(target=later)
+        t.start()
+        msg = drives.recv(timeout=None)
+        t.join()
+        assert msg.arbitration_id == 0x080
+        assert time.monotonic() - sent_at[0] >= 55 / 125_000  # 440 us at 125 kbit/s
