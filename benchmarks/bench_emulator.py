@@ -128,6 +128,29 @@ def _emulator_process(channel: str, report: Path, cpu: int | None, lockstep: boo
     return subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
+def _stop_emulator(proc: subprocess.Popen) -> str:
+    """SIGTERM (it writes its report), SIGKILL after 30 s; returns its stderr."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+    return err
+
+
+def _emulator_report(report_path: Path, err: str, out: dict) -> dict | None:
+    """The emulator's end report, its SYNC timing copied into ``out["emulator"]``; without a
+    report, its stderr into ``out["emulator_error"]`` and None."""
+    if not report_path.exists():
+        out["emulator_error"] = err
+        return None
+    rep = json.loads(report_path.read_text())
+    out["emulator"] = {k: rep["timing"][k] for k in ("sync_interval",) + SPLIT}
+    return rep
+
+
 def two_processes(cycles: int) -> dict:
     import can
 
@@ -190,21 +213,12 @@ def two_processes(cycles: int) -> dict:
             master.disable()
             master.stop()
         finally:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            try:
-                _, err = proc.communicate(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                _, err = proc.communicate()
+            err = _stop_emulator(proc)
             if two_cpus:
                 os.sched_setaffinity(0, set(CPUS))
-    if report_path.exists():
-        rep = json.loads(report_path.read_text())
-        out["emulator"] = {k: rep["timing"][k] for k in ("sync_interval",) + SPLIT}
+    rep = _emulator_report(report_path, err, out)
+    if rep is not None:
         out["emulator"]["syncs"] = rep["syncs"]
-    else:
-        out["emulator_error"] = err
     return out
 
 
@@ -270,24 +284,15 @@ def real_time(cycles: int, rate_hz: float) -> dict:
             out["master"] = {"cycles": cycles, "feedback_late": late, "stale_frames": stale,
                              "feedback_latency_us": percentiles_us(latency)}
         finally:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            try:
-                _, err = proc.communicate(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                _, err = proc.communicate()
+            err = _stop_emulator(proc)
             if two_cpus:
                 os.sched_setaffinity(0, set(CPUS))
-    if report_path.exists():
-        rep = json.loads(report_path.read_text())
-        out["emulator"] = {k: rep["timing"][k] for k in ("sync_interval",) + SPLIT}
+    rep = _emulator_report(report_path, err, out)
+    if rep is not None:
         for k in ("syncs", "plant_time_s", "wall_since_first_sync_s", "plant_advances", "rpdo_held", "rpdo_overwritten",
                   "bus_dropped_received"):
             out["emulator"][k] = rep[k]
         out["emulator"]["faults"] = sum(len(n["faults"]) for n in rep["nodes"])
-    else:
-        out["emulator_error"] = err
     return out
 
 
