@@ -67,16 +67,8 @@ def init_ring(buf, capacity: int, dtype: np.dtype) -> None:
         hdr.release()
 
 
-class RingWriter:
-    """The producer side, used by the control loop.
-
-    Two ways to hand over a row, both O(1) and allocation-free:
-
-    - ``row = w.next_row(); <fill row fields>; w.commit()``: the loop writes straight into the
-      ring slot (``row`` is a ``numpy.void`` view; when the ring is full it is a scratch row, so
-      the loop can write unconditionally and ``commit`` counts the drop).
-    - ``w.push(records, i)``: copy row ``i`` of a records array the loop already fills.
-    """
+class _RingView:
+    """Both sides' view of an initialised ring in a shared block: the header, the row array."""
 
     def __init__(self, buf, dtype: np.dtype):
         self._buf = memoryview(buf)
@@ -91,6 +83,30 @@ class RingWriter:
         self._mask = self.capacity - 1
         self._bytes = self._buf[HEADER_BYTES : HEADER_BYTES + self.capacity * self.row_size]
         self._rows = np.ndarray((self.capacity,), dtype=dtype, buffer=self._bytes)
+
+    def release(self) -> None:
+        """Drop every view into the shared block so it can be closed."""
+        self._rows = None
+        for mv in (self._bytes, self._hdr, self._buf):
+            try:
+                mv.release()
+            except (BufferError, ValueError):
+                pass
+
+
+class RingWriter(_RingView):
+    """The producer side, used by the control loop.
+
+    Two ways to hand over a row, both O(1) and allocation-free:
+
+    - ``row = w.next_row(); <fill row fields>; w.commit()``: the loop writes straight into the
+      ring slot (``row`` is a ``numpy.void`` view; when the ring is full it is a scratch row, so
+      the loop can write unconditionally and ``commit`` counts the drop).
+    - ``w.push(records, i)``: copy row ``i`` of a records array the loop already fills.
+    """
+
+    def __init__(self, buf, dtype: np.dtype):
+        super().__init__(buf, dtype)
         # One view object per slot, made once, so next_row() returns without allocating.
         self._views = [self._rows[i] for i in range(self.capacity)]
         self._scratch_array = np.zeros(1, dtype=dtype)
@@ -204,32 +220,15 @@ class RingWriter:
     def release(self) -> None:
         """Drop every view into the shared block so it can be closed."""
         self._views = []
-        self._rows = None
         self._src = self._src_bytes = None
-        for mv in (self._bytes, self._hdr, self._buf):
-            try:
-                mv.release()
-            except (BufferError, ValueError):
-                pass
+        super().release()
 
 
-class RingReader:
+class RingReader(_RingView):
     """The consumer side, used by the publisher process."""
 
     def __init__(self, buf, dtype: np.dtype):
-        self._buf = memoryview(buf)
-        self._hdr = self._buf[:HEADER_BYTES].cast("q")
-        if self._hdr[0] != RING_MAGIC:
-            raise ValueError("shared block is not an initialised telemetry ring")
-        self.capacity = int(self._hdr[CAPACITY])
-        self.row_size = int(self._hdr[ROW_SIZE])
-        if self.row_size != dtype.itemsize:
-            raise ValueError(f"ring rows are {self.row_size} bytes, dtype has {dtype.itemsize}")
-        self.dtype = dtype
-        self._mask = self.capacity - 1
-        self._rows = np.ndarray(
-            (self.capacity,), dtype=dtype, buffer=self._buf[HEADER_BYTES : HEADER_BYTES + self.capacity * self.row_size]
-        )
+        super().__init__(buf, dtype)
         self._tail = int(self._hdr[TAIL])
 
     def available(self) -> int:
@@ -269,11 +268,3 @@ class RingReader:
     def set_error(self, message: str) -> None:
         raw = message.encode("utf-8", "replace")[: HEADER_BYTES - ERROR_OFFSET - 1] + b"\0"
         self._buf[ERROR_OFFSET : ERROR_OFFSET + len(raw)] = raw
-
-    def release(self) -> None:
-        self._rows = None
-        for mv in (self._hdr, self._buf):
-            try:
-                mv.release()
-            except (BufferError, ValueError):
-                pass
