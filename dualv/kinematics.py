@@ -67,6 +67,17 @@ def make_geometry(
 
 
 @njit(cache=True)
+def coupler_vector(geo, x, y, ca, sa, i, cq, sq):
+    """c_i = P_i - B_i: from leg ``i``'s elbow B_i (crank at angle q_i, ``cq``/``sq`` its cosine
+    and sine) to its platform end P_i, for the pose (x, y) with ``ca``/``sa`` = cos/sin alpha."""
+    s = geo[GEO_END + i]
+    h = geo[GEO_HALF_PLATFORM]
+    l1 = geo[GEO_L1]
+    return (x + s * h * ca - geo[GEO_BASE + 2 * i] - l1 * cq,
+            y + s * h * sa - geo[GEO_BASE + 2 * i + 1] - l1 * sq)
+
+
+@njit(cache=True)
 def ik_leg(geo, x, y, alpha, i):
     """Joint angle of leg ``i`` for the pose (x, y, alpha) (paper eq. 45, one leg).
 
@@ -121,8 +132,7 @@ def inverse_jacobian(geo, pose, q, jm_out):
         s = geo[GEO_END + i]
         cq = math.cos(q[i])
         sq = math.sin(q[i])
-        cx = pose[0] + s * h * ca - geo[GEO_BASE + 2 * i] - l1 * cq
-        cy = pose[1] + s * h * sa - geo[GEO_BASE + 2 * i + 1] - l1 * sq
+        cx, cy = coupler_vector(geo, pose[0], pose[1], ca, sa, i, cq, sq)
         cperp = -cx * sq + cy * cq  # c . u_perp
         hi = l1 * cperp
         jm_out[i, 0] = cx / hi
@@ -152,8 +162,7 @@ def inverse_jacobian_dot(geo, pose, pose_dot, q, q_dot, jm_dot_out):
         s = geo[GEO_END + i]
         cq = math.cos(q[i])
         sq = math.sin(q[i])
-        cx = pose[0] + s * h * ca - geo[GEO_BASE + 2 * i] - l1 * cq
-        cy = pose[1] + s * h * sa - geo[GEO_BASE + 2 * i + 1] - l1 * sq
+        cx, cy = coupler_vector(geo, pose[0], pose[1], ca, sa, i, cq, sq)
         # platform end velocity and elbow velocity
         pdx = pose_dot[0] - s * h * sa * ad
         pdy = pose_dot[1] + s * h * ca * ad

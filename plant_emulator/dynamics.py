@@ -145,8 +145,7 @@ def mass_matrix_and_forces(geo, pp, pose, pose_dot, joint_torque, mass, force, q
         cq = math.cos(qi)
         sq = math.sin(qi)
         # platform end, coupler vector
-        cx = x + s * hp * ca - geo[kin.GEO_BASE + 2 * i] - l1 * cq
-        cy = y + s * hp * sa - geo[kin.GEO_BASE + 2 * i + 1] - l1 * sq
+        cx, cy = kin.coupler_vector(geo, x, y, ca, sa, i, cq, sq)
         cperp = -cx * sq + cy * cq
         cpar = cx * cq + cy * sq
         hi = l1 * cperp
