@@ -163,7 +163,7 @@ class TimedBus(BusABC):
         offer = self.medium.offer
         for msg in msgs:
             cob_id = msg.arbitration_id
-            flags = 0 if not (msg.is_extended_id or msg.is_remote_frame or msg.is_fd or msg.is_error_frame) else flags_of(msg)
+            flags = flags_of(msg)
             data = b"" if msg.is_remote_frame else bytes(msg.data)
             if flags & FLAG_ERROR:
                 self._send_inner([(cob_id, flags, data)])

@@ -608,7 +608,7 @@ class Cia402Master:
                         else:
                             counters.stale_feedback += 1
                     else:
-                        self._dispatch(_raw_to_message(cob_id, flags, data))
+                        self._dispatch(wire.raw_to_message(cob_id, flags, data))
                     frame = recv_raw(0.0)
                 self.bus.send_raw(cob.SYNC, b"", self._pdo_flags)
             else:
@@ -669,7 +669,7 @@ class Cia402Master:
                 else:
                     self.counters.stale_feedback += 1
             else:
-                self._dispatch(_raw_to_message(cob_id, flags, data) if raw else got)
+                self._dispatch(wire.raw_to_message(cob_id, flags, data) if raw else got)
                 if self._pending_error is not None:
                     self._raise_pending()
         if self._heartbeat_watch and clock() - self._oldest_heartbeat > self.heartbeat_timeout_s:
@@ -839,8 +839,3 @@ def open_bus(interface: str, channel: str, **kwargs) -> can.BusABC:
             f"cannot open CAN interface '{interface}' channel '{channel}': {exc}. Check the "
             "interface name (python-can's: socketcan, uvcan, virtual, ...) and that the channel "
             "exists (e.g. 'ip link show vcan0' for SocketCAN).") from exc
-
-
-def _raw_to_message(cob_id: int, flags: int, data) -> can.Message:
-    """A can.Message from a raw fast-path frame (uvcan FLAG_* bits)."""
-    return wire.raw_to_message(cob_id, flags, data)
