@@ -38,7 +38,7 @@ from drivers.can_frames import (
     phase_time_s,
     wire_length,
 )
-from dualv.errors import UserError
+from user_errors import UserError
 
 __all__ = [
     "BitTiming",

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.can_frames import BitTiming, frame_time_table
-from drivers.uvcan.wire import FLAG_BRS, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
+from drivers.frame import FLAG_BRS, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
 
 #: SocketCAN's default interface queue (``ip link show can0``: qlen 10).
 DEFAULT_HOST_QUEUE = 10

@@ -35,7 +35,7 @@ from can import BusABC, CanProtocol, Message
 
 from drivers.can_frames import BitTiming
 from drivers.can_medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE, CanMedium, histogram_summary
-from drivers.uvcan.wire import FLAG_ERROR, flags_of, raw_to_message
+from drivers.frame import FLAG_ERROR, flags_of, raw_to_message
 
 HOST = "host"
 #: A wait for the next event shorter than this spins instead of sleeping (epoll sleeps in

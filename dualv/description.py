@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from dualv import kinematics as kin
-from dualv.errors import ConfigError, KinematicsError
+from user_errors import ConfigError, KinematicsError
 from dualv.tomlconfig import check, format_problems, get_table, kind_text, suggest, unit_text, unwrap, load_toml
 
 DEFAULT_DESCRIPTION = "dualv_default.toml"

@@ -134,7 +134,7 @@ def load_toml(path, what: str, hint: str) -> dict[str, Any]:
     import tomllib
     from pathlib import Path
 
-    from dualv.errors import ConfigError
+    from user_errors import ConfigError
 
     p = Path(path)
     if not p.is_file():

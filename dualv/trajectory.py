@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from dualv import kinematics as kin
-from dualv.errors import KinematicsError
+from user_errors import KinematicsError
 from dualv.workspace import check_trajectory_samples
 
 #: Table 2 of the paper: (x [mm], y [mm], alpha [deg]) via points, 0.25 s per segment,

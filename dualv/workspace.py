@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dualv import kinematics as kin
-from dualv.errors import KinematicsError
+from user_errors import KinematicsError
 
 
 @dataclass(frozen=True)

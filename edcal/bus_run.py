@@ -31,7 +31,7 @@ def check_bus_budget(interface: str | None, channel: str | None, rate_hz: float,
     (``ip -details link``). Returns the budget's summary, or None for a virtual bus.
     """
     from drivers.bus_budget import BitTiming, CycleConfig, check_cycle_fits, plan_cycle
-    from dualv.errors import UserError
+    from user_errors import UserError
 
     if interface in VIRTUAL_INTERFACES:
         return None
@@ -67,7 +67,7 @@ def split_channels(channel: str | None) -> list:
         return [None]
     parts = [c.strip() for c in str(channel).split(",")]
     if not all(parts) or len(parts) > 4:
-        from dualv.errors import UserError
+        from user_errors import UserError
 
         raise UserError(f"--channel {channel!r}: one channel, or up to four comma-separated channels (one per drive group)")
     return parts
@@ -77,7 +77,7 @@ def parse_groups(text: str | None, n_buses: int) -> list | None:
     """``1,2/3,4`` -> [(1, 2), (3, 4)] (node ids per bus, in the order of the channels)."""
     if text is None:
         return None
-    from dualv.errors import UserError
+    from user_errors import UserError
 
     try:
         groups = [tuple(int(x) for x in g.split(",")) for g in text.split("/")]

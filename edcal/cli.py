@@ -14,7 +14,7 @@ import pkgutil
 import sys
 
 from edcal import commands as _commands_pkg
-from edcal.errors import UserError
+from user_errors import UserError
 
 
 def build_parser() -> argparse.ArgumentParser:

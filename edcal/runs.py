@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from dualv.description import SCENARIOS, RobotDescription, load_description
-from dualv.errors import UserError
+from user_errors import UserError
 from dualv.trajectory import Trajectory, build_trajectory
 from rt_controller.config import ControllerConfig, load_controller_config
 from rt_controller.controller import Controller

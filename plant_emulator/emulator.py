@@ -76,8 +76,7 @@ from drivers.cia402 import cob
 from drivers.cia402.emcy import EmcyCode
 from drivers.cia402.od import DriveDictionary
 from drivers.units import nm_to_micro_nm
-from drivers.uvcan import FLAG_BRS, FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
-from drivers.uvcan.wire import flags_of
+from drivers.frame import FLAG_BRS, FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE, flags_of
 from plant_emulator.drive import DriveNode, NodeReport
 from plant_emulator.drive.ratings import rated_dictionary, ratings_of_plant
 from plant_emulator.faults import FaultPlan, SyncActions

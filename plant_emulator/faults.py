@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from typing import Iterable
 
 from drivers.cia402.emcy import EmcyCode, emcy_meaning
-from dualv.errors import UserError
+from user_errors import UserError
 
 #: Exit status of an injected power loss (``die``), unless ``status=`` says otherwise.
 POWER_LOSS_EXIT_STATUS = 3

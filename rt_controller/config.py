@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from dualv.errors import ConfigError
+from user_errors import ConfigError
 from dualv.tomlconfig import format_problems, is_number, load_toml, suggest, unwrap
 
 CONTROLLERS = ("pd", "dcal", "edcal")

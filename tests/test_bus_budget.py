@@ -23,7 +23,7 @@ from drivers.bus_budget import (
     plan_cycle,
     split_nodes,
 )
-from dualv.errors import UserError
+from user_errors import UserError
 from edcal.cli import main
 
 # ---------------------------------------------------------------- classic CAN lengths

@@ -125,7 +125,7 @@ def test_no_drives_on_the_bus_is_a_clear_error(uvcan_channel, tmp_path):
 
 
 def test_a_rate_the_physical_bus_cannot_carry_is_refused_before_anything_moves():
-    from dualv.errors import UserError
+    from user_errors import UserError
     from edcal.bus_run import check_bus_budget
 
     with pytest.raises(UserError, match=r"cannot carry 10000 Hz(.|\n)*one cycle takes 1055\.0 us(.|\n)*at most 948 Hz"):

@@ -9,7 +9,7 @@ import pytest
 
 from drivers.can_frames import BitTiming, frame_time_s
 from drivers.can_medium import CanMedium, arbitration_key
-from drivers.uvcan.wire import FLAG_BRS, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
+from drivers.frame import FLAG_BRS, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
 
 US = 1e-6
 SYNC_US, RPDO_US, TPDO_US = 55.0, 115.0, 135.0

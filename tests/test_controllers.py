@@ -11,7 +11,7 @@ import pytest
 from dualv import kinematics as kin
 from dualv import lumped_model as lm
 from dualv.description import load_description
-from dualv.errors import ConfigError
+from user_errors import ConfigError
 from dualv.trajectory import build_trajectory
 from edcal.simulation import simulate
 from plant_emulator.identification import effective_platform_parameters

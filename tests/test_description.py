@@ -9,7 +9,7 @@ import tomllib
 import pytest
 
 from dualv.description import default_description_path, description_from_dict, load_description
-from dualv.errors import ConfigError
+from user_errors import ConfigError
 
 DEFAULT = tomllib.loads(default_description_path().read_text())
 

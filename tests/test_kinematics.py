@@ -8,7 +8,7 @@ import pytest
 
 from dualv import kinematics as kin
 from dualv.description import load_description
-from dualv.errors import KinematicsError
+from user_errors import KinematicsError
 from dualv.workspace import check_pose
 
 DESC = load_description()

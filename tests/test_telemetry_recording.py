@@ -8,7 +8,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from dualv.errors import UserError
+from user_errors import UserError
 from rt_controller.telemetry import wire
 from rt_controller.telemetry.record import CYCLE_DTYPE, empty_records
 from tools import rerun_schema as S

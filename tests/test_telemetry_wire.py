@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from dualv.errors import ConfigError
+from user_errors import ConfigError
 from rt_controller.telemetry import ring as R
 from rt_controller.telemetry import wire
 from rt_controller.telemetry.config import BridgeEndpoints, TelemetryConfig, endpoint_is_local, zenoh_config_json

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dualv.description import load_description
-from dualv.errors import KinematicsError
+from user_errors import KinematicsError
 from dualv.trajectory import (
     TABLE2_POINTS_MM_DEG,
     Segment,

@@ -20,7 +20,7 @@ from pathlib import Path
 import can
 import pytest
 
-from dualv.errors import UserError
+from user_errors import UserError
 from drivers.uvcan import (
     FLAG_EXTENDED,
     FLAG_FD,

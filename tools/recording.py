@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dualv.errors import UserError
+from user_errors import UserError
 from rt_controller.telemetry.record import CYCLE_DTYPE
 from rt_controller.telemetry.wire import WireFormatError, dtype_from_schema, make_run_meta
 from tools import rerun_schema as S

@@ -378,7 +378,7 @@ class TelemetryBridge:
         try:
             session = zenoh.open(make_zenoh_config(listen=self.endpoints.listen, connect=self.endpoints.connect))
         except Exception as exc:
-            from dualv.errors import UserError
+            from user_errors import UserError
 
             raise UserError(
                 f"cannot open a Zenoh session (connect {list(self.endpoints.connect)}, listen "
@@ -516,7 +516,7 @@ def add_attach_arguments(p) -> None:
 
 def apply_process_placement(args) -> None:
     """``--nice`` / ``--cpus``: keep the bridge off the control loop's CPU."""
-    from dualv.errors import UserError
+    from user_errors import UserError
 
     if not 0 <= args.nice <= 19:
         raise UserError(f"--nice {args.nice}: use 0..19")
@@ -549,7 +549,7 @@ def _positive_seconds(text: str) -> float:
 def endpoints_from_args(args) -> BridgeEndpoints:
     from rt_controller.telemetry.wire import validate_robot_name
 
-    from dualv.errors import UserError
+    from user_errors import UserError
 
     try:
         validate_robot_name(args.robot)

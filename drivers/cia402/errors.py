@@ -2,12 +2,12 @@
 
 Every exception carries the data needed to decide what to do (node, codes), and a
 message that says what happened and what to try. :class:`BusError` is also a
-:class:`dualv.errors.UserError` because its usual cause is a wrong interface/channel.
+:class:`user_errors.UserError` because its usual cause is a wrong interface/channel.
 """
 
 from __future__ import annotations
 
-from dualv.errors import UserError
+from user_errors import UserError
 from drivers.cia402.abort import abort_meaning
 from drivers.cia402.emcy import emcy_meaning
 

@@ -13,7 +13,7 @@ Registered under python-can's ``can.interface`` entry point, so ``python -m can.
 from .bus import UVCanBus, UVCanStats
 from .channel_dir import ENV_DIR, default_base_dir, validate_channel
 from .errors import UVCanClosedError, UVCanConfigError, UVCanFrameError
-from .wire import FLAG_BRS, FLAG_ERROR, FLAG_ESI, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
+from ..frame import FLAG_BRS, FLAG_ERROR, FLAG_ESI, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
 
 __all__ = [
     "ENV_DIR",

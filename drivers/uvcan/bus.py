@@ -44,6 +44,7 @@ from typing import Iterable, Optional
 
 from can import BusABC, CanProtocol, Message
 
+from .. import frame
 from . import wire
 from .channel_dir import GENERATION_SLICE as _GEN_SLICE
 from .channel_dir import ChannelDir, ensure_base_dir, list_channels, resolve_base_dir, validate_channel
@@ -53,10 +54,10 @@ _SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
 _HEADER_SIZE = wire.HEADER_SIZE
 _HEADER_UNPACK = wire.HEADER.unpack_from
 _SEQ_MASK = wire.SEQ_MASK
-_FLAG_FD = wire.FLAG_FD
-_FLAG_REMOTE = wire.FLAG_REMOTE
-_FD_MAX_LEN = wire.FD_MAX_LEN
-_FLAG_BITS = wire.FLAG_BITS
+_FLAG_FD = frame.FLAG_FD
+_FLAG_REMOTE = frame.FLAG_REMOTE
+_FD_MAX_LEN = frame.FD_MAX_LEN
+_FLAG_BITS = frame.FLAG_BITS
 _EPOLLIN = select.EPOLLIN
 #: One read takes up to this much of a connection's queue (about 3,600 classic frames).
 _RX_CHUNK = 65536

@@ -1,7 +1,7 @@
 """Errors raised by the uvcan interface.
 
 Each error is both the python-can exception a python-can program expects and, where the
-user caused it, a :class:`dualv.errors.UserError`, so the ``edcal`` command line prints it
+user caused it, a :class:`user_errors.UserError`, so the ``edcal`` command line prints it
 without a traceback.
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import can
 
-from dualv.errors import UserError
+from user_errors import UserError
 
 
 class UVCanConfigError(can.CanInitializationError, UserError):

@@ -10,7 +10,7 @@ offset type  content
 0      u32   sequence number of the sender (one per ``send``, the same for every peer);
              a receiver that sees a gap knows that many frames were dropped for it
 4      u32   arbitration id (11 or 29 bits, no flag bits)
-8      u8    flags, ``FLAG_*`` below
+8      u8    flags, the ``FLAG_*`` bits of :mod:`drivers.frame`
 9      u8    payload length in bytes (for a remote frame: the requested DLC, no payload)
 10     bytes payload, 0..8 bytes (classic) or one of the CAN FD lengths 0..8, 12, 16, 20,
              24, 32, 48, 64 (ISO 11898-1:2015, table of DLC to data length)
@@ -24,6 +24,19 @@ from __future__ import annotations
 
 import struct
 
+from ..frame import (
+    CLASSIC_MAX_LEN,
+    FD_MAX_LEN,
+    FD_PADDED_LEN,
+    FLAG_BITS,
+    FLAG_BRS,
+    FLAG_ERROR,
+    FLAG_ESI,
+    FLAG_EXTENDED,
+    FLAG_FD,
+    FLAG_REMOTE,
+    KNOWN_FLAGS,
+)
 from .errors import UVCanFrameError
 
 HEADER = struct.Struct("<IIBB")
@@ -31,38 +44,9 @@ HEADER_SIZE = HEADER.size
 #: Largest message on the wire; receive buffers use this size.
 MAX_WIRE_SIZE = HEADER_SIZE + 64
 
-FLAG_EXTENDED = 0x01
-FLAG_REMOTE = 0x02
-FLAG_ERROR = 0x04
-FLAG_FD = 0x08
-FLAG_BRS = 0x10
-FLAG_ESI = 0x20
-_KNOWN_FLAGS = 0x3F
-
 SEQ_MASK = 0xFFFFFFFF
 MAX_STANDARD_ID = 0x7FF
 MAX_EXTENDED_ID = 0x1FFFFFFF
-CLASSIC_MAX_LEN = 8
-FD_MAX_LEN = 64
-FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
-
-#: FD_PADDED_LEN[n] is the CAN FD frame length that carries n payload bytes.
-FD_PADDED_LEN = tuple(min(length for length in FD_LENGTHS if length >= n) for n in range(65))
-
-#: FLAG_BITS[flags] = (extended, remote, error, fd, brs, esi), decoded once for every flag
-#: combination so the receive path does no bit arithmetic.
-FLAG_BITS = tuple(
-    (
-        bool(f & FLAG_EXTENDED),
-        bool(f & FLAG_REMOTE),
-        bool(f & FLAG_ERROR),
-        bool(f & FLAG_FD),
-        bool(f & FLAG_BRS),
-        bool(f & FLAG_ESI),
-    )
-    for f in range(256)
-)
-
 
 def encode_message(msg, seq: int) -> bytes:
     """Validate a :class:`can.Message` and return its wire form.
@@ -159,8 +143,8 @@ def encode_raw(arbitration_id: int, data: bytes, flags: int, seq: int) -> bytes:
     length = len(data)
     if arbitration_id.__class__ is not int:
         arbitration_id = _as_id(arbitration_id)
-    if flags & ~_KNOWN_FLAGS:
-        raise UVCanFrameError(f"unknown uvcan flag bits {flags & ~_KNOWN_FLAGS:#x}")
+    if flags & ~KNOWN_FLAGS:
+        raise UVCanFrameError(f"unknown uvcan flag bits {flags & ~KNOWN_FLAGS:#x}")
     limit = MAX_EXTENDED_ID if flags & FLAG_EXTENDED else MAX_STANDARD_ID
     if not 0 <= arbitration_id <= limit:
         raise UVCanFrameError(f"arbitration id {arbitration_id:#x} is out of range 0..{limit:#x}")
@@ -206,42 +190,3 @@ def _message_slots_known() -> bool:
 
 
 FAST_MESSAGE = _message_slots_known()
-
-
-def flags_of(msg) -> int:
-    """The ``FLAG_*`` bits of a :class:`can.Message` (no validation: see :func:`encode_message`)."""
-    flags = 0
-    if msg.is_extended_id:
-        flags |= FLAG_EXTENDED
-    if msg.is_remote_frame:
-        flags |= FLAG_REMOTE
-    if msg.is_error_frame:
-        flags |= FLAG_ERROR
-    if msg.is_fd:
-        flags |= FLAG_FD
-        if msg.bitrate_switch:
-            flags |= FLAG_BRS
-        if msg.error_state_indicator:
-            flags |= FLAG_ESI
-    return flags
-
-
-def raw_to_message(arbitration_id: int, flags: int, data, *, timestamp: float = 0.0, channel=None):
-    """A :class:`can.Message` from a raw fast-path frame (the inverse of :func:`flags_of`)."""
-    import can
-
-    extended, remote, error, fd, brs, esi = FLAG_BITS[flags & 0xFF]
-    return can.Message(
-        timestamp=timestamp,
-        arbitration_id=arbitration_id,
-        data=None if remote else bytes(data),
-        dlc=len(data) if remote else None,
-        is_extended_id=extended,
-        is_remote_frame=remote,
-        is_error_frame=error,
-        is_fd=fd,
-        bitrate_switch=brs,
-        error_state_indicator=esi,
-        channel=channel,
-        check=False,
-    )

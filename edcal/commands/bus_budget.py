@@ -27,7 +27,7 @@ from drivers.bus_budget import (
     CycleConfig,
     plan_cycle,
 )
-from dualv.errors import UserError
+from user_errors import UserError
 
 DEFAULT_FD_DATA_BITRATE = 5_000_000
 _SUFFIX = {"": 1, "k": 1_000, "m": 1_000_000}

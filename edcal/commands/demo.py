@@ -17,7 +17,7 @@ from pathlib import Path
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from dualv.errors import UserError
+from user_errors import UserError
 from edcal.children import Child, edcal_argv, free_tcp_port, stop_all
 from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
 from edcal.runs import write_json

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from dualv.errors import UserError
+from user_errors import UserError
 from rt_controller.host_check import (
     DEFAULT_RT_PRIORITY,
     FAIL,

@@ -11,7 +11,7 @@ import sys
 import textwrap
 from pathlib import Path
 
-from dualv.errors import UserError
+from user_errors import UserError
 
 #: Default busy polling after each frame in lock-step [us]: a lock-step master answers within
 #: tens of microseconds, and waking a sleeping process costs 10-76 us on these machines.

@@ -27,7 +27,7 @@ import numpy as np
 
 from dualv import kinematics as kin
 from dualv.description import load_description
-from dualv.errors import UserError
+from user_errors import UserError
 from dualv.workspace import check_pose, format_pose
 from drivers.cia402.master import open_bus
 from edcal.commands._common import add_robot_argument, console, dumps, positive_float

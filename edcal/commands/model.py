@@ -11,7 +11,7 @@ from rich.table import Table
 from dualv import kinematics as kin
 from dualv import lumped_model as lm
 from dualv.description import load_description
-from dualv.errors import KinematicsError, UserError
+from user_errors import KinematicsError, UserError
 from dualv.workspace import check_pose, format_pose
 from edcal.commands._common import add_robot_argument, console, dumps
 

@@ -15,7 +15,7 @@ import argparse
 import json
 from pathlib import Path
 
-from dualv.errors import UserError
+from user_errors import UserError
 from tools.rerun_bridge import (
     BridgeResult,
     TelemetryBridge,

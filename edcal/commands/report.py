@@ -16,7 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from dualv.errors import UserError
+from user_errors import UserError
 from tools.recording import read_rrd
 from tools.report import ZOOM_S, markdown_table, write_report
 

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from dualv.errors import UserError
+from user_errors import UserError
 
 
 def register(subparsers) -> None:

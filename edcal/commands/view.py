@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from dualv.errors import UserError
+from user_errors import UserError
 from edcal.commands.record import check_output_path, exit_status, summary_lines
 from tools.recording import disable_rerun_analytics, rerun_executable, viewer_environment
 from tools.rerun_bridge import (

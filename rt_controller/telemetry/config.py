@@ -34,7 +34,7 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 
-from dualv.errors import ConfigError
+from user_errors import ConfigError
 from rt_controller.telemetry.wire import validate_robot_name
 
 log = logging.getLogger(__name__)
