@@ -1,19 +1,24 @@
 """A run of the controller over a CAN bus (the emulator's or a real one), in lock-step or in
-real time, through the whole life cycle (rt_controller.lifecycle)."""
+real time, through the whole life cycle (rt_controller.lifecycle): the composition of the
+CAN hardware, the controller and the loop, and the checks before anything moves."""
 
 from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass, field
 from typing import Callable
 
+from drivers.bus_budget import BitTiming, CycleConfig, check_cycle_fits, plan_cycle
 from drivers.cia402.master import open_bus
-from edcal.runs import prepare_run, result_record
+from edcal.runs import RunRequest, result_record
+from host.checks import SystemReader, can_interfaces
+from host.rt_process import enter_realtime, leave_realtime
 from rt_controller.hardware.base import JointScaling
-from rt_controller.hardware.can import CanHardware
+from rt_controller.hardware.can import CanHardware, CanOptions
 from rt_controller.lifecycle import LifecycleOptions, RunLifecycle
-from rt_controller.rt_process import enter_realtime, leave_realtime
 from rt_controller.telemetry.record import empty_records
+from user_errors import UserError
 
 #: Rows of the telemetry ring the loop writes into when nothing publishes them.
 RING_ROWS = 4096
@@ -30,14 +35,9 @@ def check_bus_budget(interface: str | None, channel: str | None, rate_hz: float,
     The bit timing comes from the arguments, or for SocketCAN from the kernel's link settings
     (``ip -details link``). Returns the budget's summary, or None for a virtual bus.
     """
-    from drivers.bus_budget import BitTiming, CycleConfig, check_cycle_fits, plan_cycle
-    from user_errors import UserError
-
     if interface in VIRTUAL_INTERFACES:
         return None
     if bitrate is None and interface == "socketcan" and channel:
-        from rt_controller.host_check import SystemReader, can_interfaces
-
         for link in can_interfaces(SystemReader()):
             if link.name == split_channels(channel)[0]:
                 if link.kind in ("vcan", "vxcan"):
@@ -67,8 +67,6 @@ def split_channels(channel: str | None) -> list:
         return [None]
     parts = [c.strip() for c in str(channel).split(",")]
     if not all(parts) or len(parts) > 4:
-        from user_errors import UserError
-
         raise UserError(f"--channel {channel!r}: one channel, or up to four comma-separated channels (one per drive group)")
     return parts
 
@@ -77,8 +75,6 @@ def parse_groups(text: str | None, n_buses: int) -> list | None:
     """``1,2/3,4`` -> [(1, 2), (3, 4)] (node ids per bus, in the order of the channels)."""
     if text is None:
         return None
-    from user_errors import UserError
-
     try:
         groups = [tuple(int(x) for x in g.split(",")) for g in text.split("/")]
     except ValueError:
@@ -100,52 +96,76 @@ def pdo_format_of(bus_kwargs: dict | None) -> str:
     return "fd-brs" if kw.get("data_bitrate") else "fd"
 
 
-def _default_bus_kwargs(interface: str, realtime: bool) -> dict:
-    # On the user-space bus, spin before sleeping in recv: a wake-up costs 10-76 us here,
-    # the whole period is 100 us.
+def default_bus_kwargs(interface: str) -> dict:
+    """python-can options the cyclic path wants by default on this interface."""
+    # On the user-space bus, spin before sleeping in recv: a wake-up costs a large part of a
+    # 100 us period (docs/realtime-host.md).
     if interface == "uvcan":
         return {"busy_poll_us": 200.0}
     return {}
 
 
+@dataclass(frozen=True)
+class BusConnection:
+    """Where the drives are: the python-can interface, one channel or one per drive group."""
+
+    interface: str
+    channel: str | None
+    bus_kwargs: dict = field(default_factory=dict)  # python-can options over the defaults
+    groups: list | None = None  # node ids per channel (default: split evenly in order)
+    discover_timeout_s: float = 10.0
+    sync_watchdog_ms: float | None = None  # the drives' SYNC watchdog (default 10 periods)
+
+    def options(self) -> dict:
+        kwargs = default_bus_kwargs(self.interface)
+        kwargs.update(self.bus_kwargs)
+        return kwargs
+
+    def open(self) -> list:
+        """One python-can bus per channel."""
+        kwargs = self.options()
+        return [open_bus(self.interface, c, **kwargs) for c in split_channels(self.channel)]
+
+    def watchdog_periods(self, rate_hz: float) -> int:
+        if self.sync_watchdog_ms is None:
+            return 10
+        return max(1, int(round(self.sync_watchdog_ms * 1e-3 * rate_hz)))
+
+    def hardware(self, buses: list, scaling: JointScaling, rate_hz: float, lockstep: bool, torque_off: bool = False) -> CanHardware:
+        options = CanOptions(lockstep=lockstep, sync_watchdog_periods=self.watchdog_periods(rate_hz), discover_timeout_s=self.discover_timeout_s,
+                             groups=self.groups, torque_off=torque_off, pdo_format=pdo_format_of(self.options()))
+        return CanHardware(buses if len(buses) > 1 else buses[0], scaling, rate_hz, options)
+
+
+@dataclass(frozen=True)
+class RealtimeHost:
+    """How the controller process holds its rate: the CPU it is pinned to, its priority."""
+
+    cpu: int | None = None
+    rt_priority: int | None = None
+
+
 def run_over_bus(
-    interface: str,
-    channel: str,
-    controller: str,
-    scenario: str,
-    duration_s: float,
-    robot: str | None = None,
-    controller_config: str | None = None,
-    rate_hz: float | None = None,
+    request: RunRequest,
+    connection: BusConnection,
     lockstep: bool = True,
-    progress: Callable[[int, int], None] | None = None,
-    bus_kwargs: dict | None = None,
-    cpu: int | None = None,
-    rt_priority: int | None = None,
     options: LifecycleOptions | None = None,
+    host: RealtimeHost = RealtimeHost(),
     telemetry=None,
+    progress: Callable[[int, int], None] | None = None,
     stop_holder: list | None = None,
-    sync_watchdog_ms: float | None = None,
-    discover_timeout_s: float = 10.0,
     budget: dict | None = None,
-    groups: list | None = None,
 ) -> dict:
     """Run one scenario over the bus. ``telemetry`` (optional) has ``records`` (the ring the
     loop writes into) and ``commit(cycle, row)``; ``stop_holder`` receives the lifecycle so a
-    caller can request a stop."""
-    run = prepare_run(controller, scenario, duration_s, robot, controller_config, rate_hz, keep_records=False)
+    caller can request a stop; ``budget`` (the bus budget checked) goes into the result."""
+    run = request.prepare(keep_records=False)
     records = telemetry.records if telemetry is not None else empty_records(RING_ROWS)
     run.controller.records = records
     opts = options or LifecycleOptions()
     opts.realtime = not lockstep
-    kwargs = _default_bus_kwargs(interface, opts.realtime)
-    kwargs.update(bus_kwargs or {})
-    channels = split_channels(channel)
-    buses = [open_bus(interface, c, **kwargs) for c in channels]
-    bus = buses if len(buses) > 1 else buses[0]
-    periods = 10 if sync_watchdog_ms is None else max(1, int(round(sync_watchdog_ms * 1e-3 * run.config.rate_hz)))
-    hw = CanHardware(bus, JointScaling.from_description(run.desc), run.config.rate_hz, lockstep=lockstep, sync_watchdog_periods=periods,
-                     discover_timeout_s=discover_timeout_s, groups=groups, pdo_format=pdo_format_of(kwargs))
+    buses = connection.open()
+    hw = connection.hardware(buses, JointScaling.from_description(run.desc), run.config.rate_hz, lockstep)
     n_total = run.trajectory.n_samples
     every = max(1, int(run.config.rate_hz // 2)) if opts.realtime else 500
     commit = telemetry.commit if telemetry is not None else None
@@ -160,7 +180,7 @@ def run_over_bus(
     if stop_holder is not None:
         stop_holder.append(life)
     # lock-step has no deadlines, but pinning still keeps the two processes off each other's CPU
-    rt = enter_realtime(cpu=cpu, rt_priority=rt_priority) if (opts.realtime or cpu is not None) else None
+    rt = enter_realtime(cpu=host.cpu, rt_priority=host.rt_priority) if (opts.realtime or host.cpu is not None) else None
     t0 = time.perf_counter()
     try:
         report = life.run()
@@ -173,14 +193,14 @@ def run_over_bus(
     wall = time.perf_counter() - t0
     extra = {
         "mode": "realtime" if opts.realtime else "lockstep",
-        "interface": interface,
-        "channel": channel,
+        "interface": connection.interface,
+        "channel": connection.channel,
         "phases": report.phases,
         "approach_s": report.approach_s,
         "idle_feedback_missing": report.idle_feedback_missing,
         "errors": report.errors,
         "drives_disabled": report.deactivated,
-        "sync_watchdog_periods": periods,
+        "sync_watchdog_periods": connection.watchdog_periods(run.config.rate_hz),
         "bus_budget": budget,
         "total_wall_s": wall,
         "pid": os.getpid(),

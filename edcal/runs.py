@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 
 from dualv.description import SCENARIOS, RobotDescription, load_description
-from user_errors import UserError
 from dualv.trajectory import Trajectory, build_trajectory
 from rt_controller.config import ControllerConfig, load_controller_config
 from rt_controller.controller import Controller
 from rt_controller.telemetry.record import empty_records
+from user_errors import UserError
 
 DEFAULT_DURATION_S = 20.0
 
@@ -29,6 +29,23 @@ class PreparedRun:
     controller: Controller
     scenario: str
     records: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class RunRequest:
+    """What the user asked to run: the arguments every kind of run shares."""
+
+    controller: str
+    scenario: str
+    duration_s: float = DEFAULT_DURATION_S
+    robot: str | None = None
+    controller_config: str | None = None
+    rate_hz: float | None = None
+    overrides: dict | None = None
+
+    def prepare(self, keep_records: bool = True) -> "PreparedRun":
+        return prepare_run(self.controller, self.scenario, self.duration_s, self.robot, self.controller_config, self.rate_hz,
+                           keep_records, self.overrides)
 
 
 def prepare_run(

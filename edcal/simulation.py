@@ -1,15 +1,23 @@
-"""The in-process closed loop: the controller and the emulator's plant stepping together with
-the bus's timeline and quantization, without a bus (``edcal simulate`` / ``edcal compare``)."""
+"""The in-process closed loop: the controller and the emulated robot's plant stepping together
+with the bus's timeline and quantization, without a bus (``edcal simulate`` / ``edcal compare``).
+
+The same loop and cycle step as a run over the bus (:mod:`rt_controller.loop`), in lock-step,
+on the in-process hardware: only the hardware interface differs.
+"""
 
 from __future__ import annotations
 
 from typing import Callable
 
-from edcal.inprocess import InProcessHardware
 from edcal.runs import PreparedRun, prepare_run, result_record
 from plant_emulator.plant import Plant
+from rt_controller.cycle import Phase
 from rt_controller.hardware.base import JointScaling
-from rt_controller.lockstep import run_lockstep
+from rt_controller.hardware.inprocess import InProcessHardware
+from rt_controller.loop import ControlLoop
+
+#: progress is reported every this many cycles
+PROGRESS_EVERY = 2000
 
 
 def simulate(
@@ -26,18 +34,20 @@ def simulate(
 ) -> tuple[dict, PreparedRun]:
     """Run one scenario in process. Returns (result record, the prepared run with its records).
 
-    ``progress(done, total)`` is called every few thousand cycles."""
+    ``progress(done, total)`` is called every few thousand cycles and at the end."""
     run = prepare_run(controller, scenario, duration_s, robot, controller_config, rate_hz, keep_records, overrides)
     plant = Plant(run.desc, scenario=scenario, cycle_period_s=run.config.period_s, substeps=plant_substeps)
     hw = InProcessHardware(plant, JointScaling.from_description(run.desc))
-    index = None if keep_records else (lambda k: 0)
-    outcome = run_lockstep(
-        hw,
-        run.controller,
-        run.trajectory.n_samples,
-        record_index=index,
-        progress=(lambda k: progress(k, run.trajectory.n_samples)) if progress else None,
-        should_stop=lambda: "the robot left its reachable workspace" if plant.failed else None,
-    )
+    n = run.trajectory.n_samples
+    on_cycle = None
+    if progress is not None:
+        def on_cycle(due: int, _ri: int) -> None:
+            if (due + 1) % PROGRESS_EVERY == 0:
+                progress(due + 1, n)
+
+    loop = ControlLoop(hw, run.config.rate_hz, realtime=False, stats_capacity=n, on_cycle=on_cycle)
+    outcome = loop.run([Phase("track", run.controller, n)])
+    if progress is not None:
+        progress(outcome.cycles, n)
     result = result_record(run, outcome.cycles, outcome.wall_s, outcome.stop_reason, {"mode": "in-process"})
     return result, run

@@ -1,20 +1,69 @@
 """The controller as ros2_control sees one: ``update(k, q, q_dot) -> torque``, no I/O.
 
-It owns the law's parameters, the desired-trajectory terms computed before the loop, the
-adapted estimate theta_hat and the running criteria; the real-time loop (or the in-process
-simulation, or a lock-step run over the bus) only feeds it measurements and ships its command.
+:class:`CycleController` declares what the cycle step asks of anything it runs: the control
+laws (:class:`Controller`), the zero command of the idle warm-up and the pose monitor of a
+commissioning run. A :class:`Controller` owns the law's parameters, the desired-trajectory
+terms computed before the loop, the adapted estimate theta_hat and the running criteria; the
+loop (real time, lock-step over the bus, or in process) only feeds it measurements and ships
+its command.
 """
 
 from __future__ import annotations
 
+import abc
+
 import numpy as np
 
 from rt_controller import laws, tracking
-from rt_controller.desired_terms import build_desired_terms
+from rt_controller.desired_terms import D_FF, D_QD_DOT, D_R, D_YU, build_desired_terms
 from rt_controller.telemetry.record import empty_records
 
 
-class Controller:
+class CycleController(abc.ABC):
+    """The interface between the cycle step and whatever computes the command.
+
+    Attributes the step reads: ``torque`` (the command of the cycle, written by ``update``),
+    ``records`` (the telemetry rows, row ``ri`` written by ``update`` and ``post``) and
+    ``metrics`` (the running criteria ``post`` accumulates into by default). None of the
+    methods does I/O.
+    """
+
+    torque: np.ndarray
+    records: np.ndarray
+    metrics: np.ndarray
+
+    @abc.abstractmethod
+    def update(self, k: int, q: np.ndarray, q_dot: np.ndarray, ri: int = 0) -> int:
+        """Compute ``self.torque`` for cycle ``k`` of the phase from that cycle's feedback;
+        write telemetry row ``ri``. Returns a ``laws.STEP_*`` status."""
+
+    @abc.abstractmethod
+    def post(self, ri: int = 0, metrics: np.ndarray | None = None) -> int:
+        """After the command left: what is off the command's path (FK, criteria)."""
+
+    def hold_adaptation(self, hold: bool) -> None:  # noqa: B027 - nothing to hold by default
+        """Stop (or resume) learning: the feedback of the coming cycles is predicted, not measured."""
+
+    def warm_up(self) -> None:  # noqa: B027
+        """Run the kernels once on scratch data, before the first deadline."""
+
+
+class ZeroCommand(CycleController):
+    """Commands nothing (the drives are disabled): the law of the idle warm-up."""
+
+    def __init__(self, like: CycleController):
+        self.torque = np.zeros(4)
+        self.metrics = np.zeros_like(like.metrics)
+        self.records = like.records
+
+    def update(self, k, q, q_dot, ri=0) -> int:
+        return laws.STEP_OK
+
+    def post(self, ri=0, metrics=None) -> int:
+        return 0
+
+
+class Controller(CycleController):
     """One control law tracking one precomputed trajectory.
 
     ``records`` is where each cycle's telemetry row is written (a full-run array for the
@@ -83,8 +132,6 @@ class Controller:
         """From now on, hold the desired position of cycle ``k`` at rest: the desired table
         becomes that single row with zero velocity and no feed-forward (a controlled stop from
         anywhere on the trajectory, prepared in microseconds)."""
-        from rt_controller.desired_terms import D_FF, D_QD_DOT, D_R, D_YU
-
         row = self.desired[k % self.desired.shape[0]].copy()
         row[D_QD_DOT : D_QD_DOT + 4] = 0.0
         row[D_FF : D_FF + 4] = 0.0

@@ -1,38 +1,47 @@
 """The life cycle of a run on hardware, from start-up to safe shutdown.
 
-    configure (find the drives, configure them over SDO, start them)
-    -> sample where the robot stands (one SYNC, torque off) and plan the approach
+A tracking run (:meth:`RunLifecycle.run`):
+
+    configure (find the drives, configure them, start them)
+    -> sample where the robot stands (one cycle, torque off) and plan the approach
+    -> warm up (every kernel of the cycle once; in real time, cycles with the drives disabled)
     -> activate (enable the drives, zero torque)
     -> approach: a smooth quintic from where the robot stands to the start of the trajectory
        (skipped when it is already there)
     -> track the scenario's trajectory
     -> ramp: hold the last desired position at rest (first half: full torque, the robot comes
        to rest there), then ramp the torque down to zero
-    -> deactivate (zero torque, disable the drives, NMT pre-operational)
+    -> deactivate (zero torque, disable the drives)
     -> report
+
+A commissioning run (:meth:`RunLifecycle.watch`) shares the start and the end, but never
+activates: configure, sample, warm up, then a pose monitor records the measured joints and the
+pose until stopped, and the drives stay disabled throughout.
 
 A stop request (SIGINT/SIGTERM, or the caller) at any moment ends the current phase; the loop
 then holds the desired position of that moment at rest while ramping the torque down, and
-disables. A drive fault, lost heartbeat, or feedback missing for too many cycles in a row (an
-emulator or drive that died) skips the ramp: zero torque and disable at once, as far as the
-bus still allows. If the controller itself dies, the drives fault themselves by their
-watchdogs (no RPDO for 10 SYNC periods, no SYNC for 10 periods).
+disables. Any other stop of the cycle step (:mod:`rt_controller.cycle`: a hardware error,
+feedback missing too long, a following error, a non-finite command, divergence) skips the
+ramp: zero torque and disable at once, as far as the hardware still allows. If the controller
+itself dies, the drives fault themselves by their watchdogs (no RPDO for 10 SYNC periods, no
+SYNC for 10 periods).
 """
 
 from __future__ import annotations
 
 import signal
 import time
-from dataclasses import dataclass, field
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from dualv import kinematics as kin
 from dualv.trajectory import build_trajectory, point_to_point
-from drivers.cia402.errors import DriveError
-from rt_controller.config import ControllerConfig
-from rt_controller.controller import Controller
-from rt_controller.realtime import Phase, RealtimeLoop, warm_up_loop_kernels
+from rt_controller.controller import Controller, CycleController, ZeroCommand
+from rt_controller.cycle import Phase, SafetyLimits
+from rt_controller.hardware.base import HardwareError, HardwareInterface
+from rt_controller.loop import ControlLoop, LoopResult, warm_up_loop_kernels
 
 
 @dataclass
@@ -50,6 +59,9 @@ class LifecycleOptions:
     # both processes' cyclic paths are warm (first calls, caches) when torque matters.
     idle_warmup_s: float = 0.3
 
+    def limits(self) -> SafetyLimits:
+        return SafetyLimits(max_missing_feedback=self.max_missing_feedback)
+
 
 @dataclass
 class LifecycleReport:
@@ -64,20 +76,13 @@ class LifecycleReport:
     loop_wall_s: float = 0.0  # every cycle the loop ran after enabling (approach, track, ramp)
     idle_feedback_missing: int = 0
 
-
-class ZeroCommand:
-    """A controller that commands nothing (drives disabled): the idle warm-up's law."""
-
-    def __init__(self, like: Controller):
-        self.torque = np.zeros(4)
-        self.metrics = np.zeros_like(like.metrics)
-        self.records = like.records
-
-    def update(self, k, q, q_dot, ri=0) -> int:
-        return 0
-
-    def post(self, ri=0, metrics=None) -> int:
-        return 0
+    def add(self, result: LoopResult) -> None:
+        """Count a loop result's cycles and time, and keep its error."""
+        self.loop_wall_s += result.wall_s
+        for name, n in result.phase_cycles.items():
+            self.phases[name] = self.phases.get(name, 0) + n
+        if result.error is not None:
+            self.errors.append(str(result.error))
 
 
 def ramp_scale(k: int, n: int) -> float:
@@ -92,19 +97,15 @@ def ramp_scale(k: int, n: int) -> float:
 class RunLifecycle:
     """Drives ``hw`` through the life cycle with ``controller`` tracking its trajectory."""
 
-    def __init__(self, hw, controller: Controller, options: LifecycleOptions, on_cycle=None, warn=None):
+    def __init__(self, hw: HardwareInterface, controller: CycleController, options: LifecycleOptions, on_cycle=None, warn=None,
+                 rate_hz: float | None = None):
+        """``rate_hz``: the loop's rate; default the controller's configured rate."""
         self.hw = hw
         self.controller = controller
         self.options = options
-        cfg: ControllerConfig = controller.config
-        self.loop = RealtimeLoop(
-            hw,
-            cfg.rate_hz,
-            policy=options.overrun_policy,
-            max_missing_feedback=options.max_missing_feedback,
-            on_cycle=on_cycle,
-            warn=warn,
-        )
+        self.rate_hz = float(rate_hz if rate_hz is not None else controller.config.rate_hz)
+        self.loop = ControlLoop(hw, self.rate_hz, realtime=options.realtime, policy=options.overrun_policy,
+                                limits=options.limits(), on_cycle=on_cycle, warn=warn)
         self.report = LifecycleReport()
         self._stop_reason: str | None = None
 
@@ -116,6 +117,48 @@ class RunLifecycle:
     def _on_signal(self, signum, _frame) -> None:
         self.request_stop(f"stopped by {signal.Signals(signum).name}")
 
+    @contextmanager
+    def _signals(self):
+        previous = {}
+        if self.options.handle_signals:
+            previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
+
+    @property
+    def _cyclic_deadline_s(self) -> float:
+        # about a period for the feedback of a cycle, but never below what a wake-up costs
+        return max(0.7 / self.rate_hz, 70e-6)
+
+    # -- the stages both kinds of run share -------------------------------------------------
+    def _configure(self) -> bool:
+        """Configure the hardware; False when a stop was requested meanwhile."""
+        t = time.perf_counter()
+        self.hw.configure()
+        self.report.phase_wall_s["configure"] = time.perf_counter() - t
+        if self._stop_reason:
+            self.report.stop_reason = self._stop_reason
+            return False
+        return True
+
+    def _warm_up(self, *controllers: CycleController) -> None:
+        """Load every kernel of the cycle now: a first call costs milliseconds."""
+        for c in controllers:
+            c.warm_up()
+        warm_up_loop_kernels()
+        self.hw.warm_up()
+
+    def _deactivate(self, activated: bool) -> None:
+        rep = self.report
+        try:
+            self.hw.deactivate()
+            rep.deactivated = activated
+        except Exception as exc:  # the bus may be gone; the drives' watchdogs take over
+            rep.errors.append(f"deactivate: {exc}")
+
     # -- the approach --------------------------------------------------------------------
     def _plan_approach(self, q: np.ndarray) -> Controller | None:
         ctrl = self.controller
@@ -125,7 +168,7 @@ class RunLifecycle:
         pose = np.empty(3)
         it = kin.forward_kinematics(geo, q, start, pose, 1e-12, 50, np.empty(4), np.empty((4, 3)), np.empty(3), np.empty(4))
         if it < 0:
-            raise DriveError(
+            raise HardwareError(
                 "the measured joint positions give no platform pose near the trajectory start "
                 f"(FK code {it}): check the joint offsets/directions in the robot description, or home the robot"
             )
@@ -138,99 +181,96 @@ class RunLifecycle:
         duration = max(o.approach_min_s, 1.875 * max(d_lin, d_rot * 0.5 * desc.platform_length) / o.approach_speed_m_s)
         cfg = ctrl.config
         traj = build_trajectory(desc, cfg.rate_hz, duration, segments=point_to_point(pose, start, duration), repeat=False, what="approach move")
-        from dataclasses import replace
-
         pd = replace(cfg, kind="pd")  # no model, no adaptation: the estimate starts with the scenario
         self.report.approach_s = duration
         return Controller(pd, desc, traj, records=ctrl.records)
 
-    def _idle_warmup(self, cyclic_timeout: float) -> None:
+    def _idle_warmup(self) -> None:
         """Run the cycle at the real rate with the drives disabled and a zero command."""
         hw = self.hw
-        ctrl = self.controller
-        n = int(round(self.options.idle_warmup_s * ctrl.config.rate_hz))
-        if hasattr(hw, "enter_cyclic"):
-            hw.enter_cyclic(cyclic_timeout)
-        idle = RealtimeLoop(hw, ctrl.config.rate_hz, max_missing_feedback=n + 1, warn=lambda _m: None)
-        result = idle.run([Phase("idle", ZeroCommand(ctrl), n)])
+        n = int(round(self.options.idle_warmup_s * self.rate_hz))
+        hw.enter_cyclic(self._cyclic_deadline_s)
+        idle = ControlLoop(hw, self.rate_hz, limits=SafetyLimits(max_missing_feedback=n + 1), warn=lambda _m: None)
+        result = idle.run([Phase("idle", ZeroCommand(self.controller), n)])
         self.report.phases["idle"] = result.phase_cycles.get("idle", 0)
         self.report.idle_feedback_missing = idle.stats.feedback_missing
-        if hasattr(hw, "enter_cyclic"):
-            hw.enter_cyclic(getattr(hw, "slow_feedback_timeout_s", 0.5))
+        hw.leave_cyclic()
         if result.error is not None:
             raise result.error
 
-    # -- the run ---------------------------------------------------------------------------
+    # -- a tracking run ------------------------------------------------------------------------
     def run(self) -> LifecycleReport:
         o = self.options
         rep = self.report
         hw = self.hw
         ctrl = self.controller
-        previous = {}
-        if o.handle_signals:
-            previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         activated = False
-        try:
-            t = time.perf_counter()
-            hw.configure()
-            rep.phase_wall_s["configure"] = time.perf_counter() - t
-            if self._stop_reason:
-                rep.stop_reason = self._stop_reason
-                return rep
-            q, _ = hw.read()  # one SYNC with the drives disabled: where does the robot stand?
-            approach = self._plan_approach(q.copy())
-            # load every kernel of the cycle now: a first call costs milliseconds
-            ctrl.warm_up()
-            if approach is not None:
-                approach.warm_up()
-            warm_up_loop_kernels()
-            if hasattr(hw, "warm_up"):
-                hw.warm_up()
-            cyclic_timeout = max(0.7 / ctrl.config.rate_hz, 70e-6)
-            if o.realtime and o.idle_warmup_s > 0:
-                self._idle_warmup(cyclic_timeout)
-            t = time.perf_counter()
-            hw.activate()
-            activated = True
-            rep.phase_wall_s["activate"] = time.perf_counter() - t
-            if o.realtime and hasattr(hw, "enter_cyclic"):
-                hw.enter_cyclic(cyclic_timeout)
-            phases = []
-            if approach is not None:
-                phases.append(Phase("approach", approach, approach.trajectory.n_samples, metrics=np.zeros_like(ctrl.metrics)))
-            phases.append(Phase("track", ctrl, ctrl.trajectory.n_samples))
-            t = time.perf_counter()
-            result = self.loop.run(phases, realtime=o.realtime)
-            rep.track_wall_s = time.perf_counter() - t
-            rep.loop_wall_s = result.wall_s
-            rep.phases.update(result.phase_cycles)
-            rep.stop_reason = result.stop_reason
-            # a controlled stop (hold and ramp) only when the loop can still control the robot
-            healthy = result.error is None and not result.stop_reason.startswith(("feedback missing", "following error")) and "non-finite" not in result.stop_reason
-            if result.error is not None:
-                rep.errors.append(str(result.error))
-            if healthy:
-                # controlled stop: hold where the desired trajectory is now, at rest, ramp down
-                k_now = result.phase_cycles.get("track", 0)
-                ctrl.enter_hold(k_now)
-                n_ramp = max(1, int(round(o.ramp_s * ctrl.config.rate_hz)))
-                self.loop.stop_request = None
-                ramp = Phase("ramp", ctrl, n_ramp, torque_scale=lambda k, n=n_ramp: ramp_scale(k, n), metrics=np.zeros_like(ctrl.metrics))
-                r2 = self.loop.run([ramp], realtime=o.realtime)
-                rep.loop_wall_s += r2.wall_s
-                rep.phases.update({k: rep.phases.get(k, 0) + v for k, v in r2.phase_cycles.items()})
-                if r2.error is not None:
-                    rep.errors.append(str(r2.error))
-            return rep
-        except DriveError as exc:
-            rep.errors.append(f"{type(exc).__name__}: {exc}")
-            rep.stop_reason = f"{type(exc).__name__}: {exc}"
-            return rep
-        finally:
+        with self._signals():
             try:
-                hw.deactivate()
-                rep.deactivated = activated
-            except Exception as exc:  # the bus may be gone; the drives' watchdogs take over
-                rep.errors.append(f"deactivate: {exc}")
-            for s, h in previous.items():
-                signal.signal(s, h)
+                if not self._configure():
+                    return rep
+                q, _ = hw.read()  # one cycle with the drives disabled: where does the robot stand?
+                approach = self._plan_approach(q.copy())
+                self._warm_up(ctrl, *([approach] if approach is not None else []))
+                if o.realtime and o.idle_warmup_s > 0:
+                    self._idle_warmup()
+                t = time.perf_counter()
+                hw.activate()
+                activated = True
+                rep.phase_wall_s["activate"] = time.perf_counter() - t
+                if o.realtime:
+                    hw.enter_cyclic(self._cyclic_deadline_s)
+                phases = []
+                if approach is not None:
+                    phases.append(Phase("approach", approach, approach.trajectory.n_samples, metrics=np.zeros_like(ctrl.metrics)))
+                phases.append(Phase("track", ctrl, ctrl.trajectory.n_samples))
+                t = time.perf_counter()
+                result = self.loop.run(phases)
+                rep.track_wall_s = time.perf_counter() - t
+                rep.add(result)
+                rep.stop_reason = result.stop_reason
+                if result.stop is None or result.stop.controlled:
+                    self._ramp(result.phase_cycles.get("track", 0))
+                return rep
+            except HardwareError as exc:
+                rep.errors.append(str(exc))
+                rep.stop_reason = str(exc)
+                return rep
+            finally:
+                self._deactivate(activated)
+
+    def _ramp(self, k_now: int) -> None:
+        """Controlled stop: hold where the desired trajectory is now, at rest, and ramp down."""
+        ctrl = self.controller
+        ctrl.enter_hold(k_now)
+        n_ramp = max(1, int(round(self.options.ramp_s * self.rate_hz)))
+        self.loop.stop_request = None
+        ramp = Phase("ramp", ctrl, n_ramp, torque_scale=lambda k, n=n_ramp: ramp_scale(k, n), metrics=np.zeros_like(ctrl.metrics))
+        self.report.add(self.loop.run([ramp]))
+
+    # -- a commissioning run ------------------------------------------------------------------
+    def watch(self, n_cycles: int) -> LifecycleReport:
+        """Commissioning: ``controller`` (a pose monitor, which commands nothing) runs for
+        ``n_cycles`` or until stopped; the drives are never activated."""
+        rep = self.report
+        hw = self.hw
+        monitor = self.controller
+        with self._signals():
+            try:
+                if not self._configure():
+                    return rep
+                self._warm_up(monitor)
+                # a first sample with the slow deadline: the loop starts from a complete feedback
+                q, _ = hw.read()
+                monitor.start_from(q)
+                hw.enter_cyclic(self._cyclic_deadline_s)
+                result = self.loop.run([Phase("monitor", monitor, n_cycles)])
+                rep.add(result)
+                rep.stop_reason = result.stop_reason
+                return rep
+            except HardwareError as exc:
+                rep.errors.append(str(exc))
+                rep.stop_reason = str(exc)
+                return rep
+            finally:
+                self._deactivate(False)

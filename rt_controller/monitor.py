@@ -13,6 +13,9 @@ import numpy as np
 from numba import njit
 
 from dualv import kinematics as kin
+from rt_controller import laws
+from rt_controller.controller import CycleController
+from rt_controller.telemetry.record import empty_records
 from rt_controller.tracking import new_metrics
 
 
@@ -50,8 +53,8 @@ def monitor_pose(geo, records, ri, guess, work):
     return it
 
 
-class PoseMonitor:
-    """The loop's "controller" in commissioning mode (same interface as Controller)."""
+class PoseMonitor(CycleController):
+    """The loop's controller in commissioning mode: records, never commands."""
 
     def __init__(self, desc, rate_hz: float, records: np.ndarray):
         self.desc = desc
@@ -70,7 +73,7 @@ class PoseMonitor:
 
     def update(self, k: int, q, q_dot, ri: int = 0) -> int:
         monitor_step(self.records, ri, k, self.dt, q, q_dot)
-        return 0
+        return laws.STEP_OK
 
     def post(self, ri: int = 0, metrics=None) -> int:
         it = monitor_pose(self.geo, self.records, ri, self.pose, self._work)
@@ -91,8 +94,6 @@ class PoseMonitor:
             self.pose[:] = out
 
     def warm_up(self) -> None:
-        from rt_controller.telemetry.record import empty_records
-
         scratch = empty_records(1)
         monitor_step(scratch, 0, 0, self.dt, np.zeros(4), np.zeros(4))
         monitor_pose(self.geo, scratch, 0, np.array(self.pose), self._work)

@@ -92,7 +92,7 @@ def numba_kernels_compiled():
     from edcal.runs import prepare_run
     from plant_emulator.plant import warm_up
     from rt_controller.hardware.base import JointScaling
-    from rt_controller.realtime import warm_up_loop_kernels
+    from rt_controller.loop import warm_up_loop_kernels
 
     desc = load_description()
     warm_up(desc)

@@ -188,18 +188,18 @@ def test_pd_does_not_adapt_and_dcal_does():
 
 
 def test_a_torque_computed_at_sync_k_acts_from_sync_k_plus_1():
-    """The timeline of DESIGN section 4, in process: a command sent after the samples of SYNC
-    0 must not show in the samples of SYNC 1 (it is applied at SYNC 1) but must at SYNC 2."""
-    from edcal.inprocess import InProcessHardware
+    """The timeline of one cycle (docs/bus-protocol.md section 3), in process: a command sent
+    after the samples of SYNC 0 must not show in the samples of SYNC 1 (it is applied at SYNC 1)
+    but must at SYNC 2. ``read`` is the SYNC."""
     from plant_emulator.plant import Plant
     from rt_controller.hardware.base import JointScaling
+    from rt_controller.hardware.inprocess import InProcessHardware
 
     def run(torque):
         plant = Plant(DESC, friction=False)
         hw = InProcessHardware(plant, JointScaling.from_description(DESC))
         seen = []
         for k in range(3):
-            hw.trigger()
             q, _ = hw.read()
             seen.append(q.copy())
             hw.write(np.array(torque if k == 0 else [0.0] * 4))

@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 
 from drivers.cia402.errors import DriveFault, FeedbackTimeout
-from edcal.inprocess import InProcessHardware
 from edcal.runs import prepare_run
 from plant_emulator.plant import Plant
-from rt_controller.hardware.base import JointScaling
+from rt_controller.cycle import Phase, SafetyLimits
+from rt_controller.hardware.base import FeedbackMissing, HardwareError, JointScaling
+from rt_controller.hardware.inprocess import InProcessHardware
 from rt_controller.lifecycle import LifecycleOptions, RunLifecycle
-from rt_controller.realtime import Phase, RealtimeLoop
+from rt_controller.loop import ControlLoop
 from rt_controller.telemetry.record import empty_records
 
 
@@ -40,13 +41,13 @@ class Hardware(InProcessHardware):
         super().deactivate()
 
     def read(self):
-        self.trigger()
         n = self.reads
         self.reads += 1
         if n in self.fail_reads:
-            raise FeedbackTimeout([1, 2, 3, 4], n, 1e-4)
+            self.plant.sync(self.pending_unm, self.enabled)  # the SYNC happened; its feedback was lost
+            raise FeedbackMissing(str(FeedbackTimeout([1, 2, 3, 4], n, 1e-4)))
         if self.fault_at is not None and n >= self.fault_at:
-            raise DriveFault(2, 0x8611, 0x81, "test fault")
+            raise HardwareError.caused_by(DriveFault(2, 0x8611, 0x81, "test fault"))
         return super().read()
 
     def held(self):
@@ -123,7 +124,7 @@ def test_an_occasional_lost_feedback_is_survived_and_counted():
 
 
 def test_a_longer_gap_in_the_feedback_releases_the_last_command():
-    from rt_controller.realtime import HOLD_DECAY, PREDICTED_CYCLES
+    HOLD_DECAY, PREDICTED_CYCLES = SafetyLimits().hold_decay, SafetyLimits().predicted_cycles
 
     run, hw, life = setup(max_missing_feedback=50)
     gap = range(2000, 2020)
@@ -214,7 +215,7 @@ def test_overrun_policies(policy, expect_missed):
     plant = Plant(run.desc)
     hw = SlowOnce(plant, JointScaling.from_description(run.desc), clock, at=100, stall_ns=450_000)
     run.controller.records = empty_records(64)
-    loop = RealtimeLoop(hw, 10000.0, policy=policy, clock_ns=clock, warn=lambda m: None)
+    loop = ControlLoop(hw, 10000.0, policy=policy, clock_ns=clock, warn=lambda m: None)
     res = loop.run([Phase("track", run.controller, 300)])
     s = loop.stats
     assert s.overruns >= 1  # the stalled cycle ran past the next deadline
@@ -248,7 +249,7 @@ def test_drives_that_could_not_be_disabled_are_not_reported_disabled():
             self.stopped = True
 
     with can.Bus(interface="virtual", channel="deactivate-test") as bus:
-        hw = CanHardware(bus, JointScaling.from_description(prepare_run("pd", "nominal", 0.1).desc), 1000.0)
+        hw = CanHardware(bus, JointScaling.from_description(prepare_run("pd", "nominal", 0.1).desc), 1000.0)  # default CanOptions
         hw.masters = [Master((1, 2), True), Master((3, 4), False)]
         with pytest.raises(DeactivateError, match=r"disable nodes \[1, 2\]: FeedbackTimeout"):
             hw.deactivate()

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from rt_controller.hardware.base import JointScaling
-from rt_controller.hardware.can import CanHardware
+from rt_controller.hardware.can import CanHardware, CanOptions
 
 CPR = 1_280_000
 
@@ -41,7 +41,7 @@ def two_buses(uvcan_dir, tmp_path, processes):
 
 def test_four_drives_on_two_buses(two_buses):
     buses, procs, reports = two_buses
-    hw = CanHardware(buses, JointScaling(CPR, [0] * 4, [1] * 4), 10000.0, lockstep=True)
+    hw = CanHardware(buses, JointScaling(CPR, [0] * 4, [1] * 4), 10000.0, CanOptions(lockstep=True))
     assert hw.groups == [(1, 2), (3, 4)]
     hw.configure()
     hw.activate()
@@ -66,6 +66,6 @@ def test_four_drives_on_two_buses(two_buses):
 
 def test_drive_groups_must_cover_every_joint_once():
     with pytest.raises(ValueError, match="must hold each of the nodes"):
-        CanHardware([object(), object()], JointScaling(CPR, [0] * 4, [1] * 4), 1000.0, groups=[(1, 2), (2, 3)])
+        CanHardware([object(), object()], JointScaling(CPR, [0] * 4, [1] * 4), 1000.0, CanOptions(groups=[(1, 2), (2, 3)]))
     with pytest.raises(ValueError, match="2 buses but 1 drive groups"):
-        CanHardware([object(), object()], JointScaling(CPR, [0] * 4, [1] * 4), 1000.0, groups=[(1, 2, 3, 4)])
+        CanHardware([object(), object()], JointScaling(CPR, [0] * 4, [1] * 4), 1000.0, CanOptions(groups=[(1, 2, 3, 4)]))

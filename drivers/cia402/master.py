@@ -56,15 +56,16 @@ from drivers.cia402.setup import DriveSetup
 from drivers.cia402.statemachine import Command, State, Status, decode_state
 from drivers.cia402.statemachine import state_name as cia402_state_name
 from drivers.units import nm_to_micro_nm
-from drivers import frame
+from drivers.frame import NOT_CANOPEN, raw_to_message
+from drivers.frame import PDO_FORMATS as FRAME_FORMATS
 
 # Kinds of received identifiers in the routing table.
 _UNKNOWN, _FEEDBACK, _STATUS, _EMCY, _HEARTBEAT, _SDO, _OWN = range(7)
 #: Raw-frame flag bits that make a frame something other than a plain data frame (FD and BRS
 #: do not: a CAN FD data frame is one).
-_NOT_PLAIN = frame.NOT_CANOPEN
+_NOT_PLAIN = NOT_CANOPEN
 #: The frame formats of the cyclic exchange, and their raw-frame flags.
-PDO_FORMATS = frame.PDO_FORMATS
+PDO_FORMATS = FRAME_FORMATS
 
 
 class NodesMissing(ConfigurationMismatch):
@@ -608,7 +609,7 @@ class Cia402Master:
                         else:
                             counters.stale_feedback += 1
                     else:
-                        self._dispatch(frame.raw_to_message(cob_id, flags, data))
+                        self._dispatch(raw_to_message(cob_id, flags, data))
                     frame = recv_raw(0.0)
                 self.bus.send_raw(cob.SYNC, b"", self._pdo_flags)
             else:
@@ -669,7 +670,7 @@ class Cia402Master:
                 else:
                     self.counters.stale_feedback += 1
             else:
-                self._dispatch(frame.raw_to_message(cob_id, flags, data) if raw else got)
+                self._dispatch(raw_to_message(cob_id, flags, data) if raw else got)
                 if self._pending_error is not None:
                     self._raise_pending()
         if self._heartbeat_watch and clock() - self._oldest_heartbeat > self.heartbeat_timeout_s:

@@ -9,6 +9,8 @@ from rich.table import Table
 from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
 from edcal.commands.simulate import recording_meta, results_table, simulate_with_progress
 from edcal.runs import DEFAULT_DURATION_S, write_json
+from plant_emulator.identification import effective_platform_parameters
+from tools.report import write_figures
 
 #: The paper's results on the real robot (Tables 3 and 4).
 PAPER_TABLES = {
@@ -61,7 +63,6 @@ def compare(args: argparse.Namespace) -> tuple[dict, dict]:
             100.0 * (e - d) / d for d, e in zip(results["dcal"]["torque_rms_nm"], results["edcal"]["torque_rms_nm"])
         ],
     }
-    from plant_emulator.identification import effective_platform_parameters
 
     prepared = runs["dcal"]
     out["theta_effective"] = effective_platform_parameters(prepared.desc, prepared.trajectory, args.scenario)["theta_effective"]
@@ -78,8 +79,6 @@ def compare(args: argparse.Namespace) -> tuple[dict, dict]:
 def run(args: argparse.Namespace) -> int:
     out, runs = compare(args)
     if args.plots:
-        from tools.report import write_figures
-
         recs = {name: r.records[: out[name]["cycles"]] for name, r in runs.items()}
         meta = recording_meta(runs["dcal"], out["dcal"])
         meta["controller"] = "dcal+edcal"

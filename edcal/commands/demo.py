@@ -17,10 +17,12 @@ from pathlib import Path
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from user_errors import UserError
 from edcal.children import Child, edcal_argv, free_tcp_port, stop_all
 from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
-from edcal.runs import write_json
+from edcal.commands.run import print_timing
+from edcal.commands.simulate import results_table
+from edcal.runs import RunRequest, write_json
+from user_errors import UserError
 
 DEFAULT_RRD = "edcal-demo.rrd"
 DEMO_WATCHDOG_MS = 100.0
@@ -67,9 +69,7 @@ def run(args: argparse.Namespace) -> int:
     if rrd is not None and rrd.suffix != ".rrd":
         raise UserError(f"--rrd {rrd}: a Rerun recording must end in .rrd")
     # Validate the configuration here, before any process starts.
-    from edcal.runs import prepare_run
-
-    prepare_run(args.controller, args.scenario, args.duration, args.robot, args.controller_config, args.rate, keep_records=False)
+    RunRequest(args.controller, args.scenario, args.duration, args.robot, args.controller_config, args.rate).prepare(keep_records=False)
 
     work = Path(tempfile.mkdtemp(prefix="edcal-demo-"))
     channel = f"demo{os.getpid() % 100000}"
@@ -145,9 +145,6 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, result)
     if args.json != "-":
-        from edcal.commands.run import print_timing
-        from edcal.commands.simulate import results_table
-
         c.print(results_table({args.controller: result}, f"demo: {args.scenario} scenario, {result['mode']}, over uvcan/{channel}", result["theta_lumped"]))
         c.print(f"{result['cycles']} cycles tracked in {result['wall_s']:.2f} s; stop: {result['stop_reason']}; drives disabled: {result['drives_disabled']}")
         if result["mode"] == "realtime":

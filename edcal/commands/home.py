@@ -33,7 +33,7 @@ from drivers.cia402.master import open_bus
 from edcal.commands._common import add_robot_argument, console, dumps, positive_float
 from edcal.commands.model import parse_pose
 from rt_controller.hardware.base import JointScaling
-from rt_controller.hardware.can import CanHardware
+from rt_controller.hardware.can import CanHardware, CanOptions
 
 
 def register(sub) -> None:
@@ -55,7 +55,7 @@ def register(sub) -> None:
 def read_counts(interface: str, channel: str, desc, samples: int) -> np.ndarray:
     """Encoder counts of the four drives, torque off (configured, started, never enabled)."""
     bus = open_bus(interface, channel)
-    hw = CanHardware(bus, JointScaling.from_description(desc), 1000.0, lockstep=False, torque_off=True)
+    hw = CanHardware(bus, JointScaling.from_description(desc), 1000.0, CanOptions(lockstep=False, torque_off=True))
     try:
         hw.configure()
         rows = []

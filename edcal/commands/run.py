@@ -3,20 +3,29 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
 
+from rich.table import Table
+
+from dualv.description import load_description
+from edcal.bus_run import BusConnection, RealtimeHost, check_bus_budget, parse_groups, run_over_bus, split_channels
 from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
+from edcal.commands.bus_budget import parse_bitrate
 from edcal.commands.simulate import progress_bar, results_table
-from edcal.runs import DEFAULT_DURATION_S, write_json
-from rt_controller.config import CONTROLLERS
-from rt_controller.realtime import POLICIES
+from edcal.commissioning import run_torque_off as commission
+from edcal.runs import DEFAULT_DURATION_S, RunRequest, write_json
+from rt_controller.config import CONTROLLERS, load_controller_config, load_section
+from rt_controller.lifecycle import LifecycleOptions
+from rt_controller.loop import POLICIES
+from rt_controller.telemetry.config import TelemetryConfig, add_publisher_arguments, apply_publisher_arguments
+from rt_controller.telemetry.publisher import TelemetryPublisher
+from rt_controller.telemetry.record import empty_records
 
 
 def register(sub) -> None:
-    from edcal.commands.bus_budget import parse_bitrate
-
     p = sub.add_parser(
         "run",
         help="run a controller against CiA 402 drives on a CAN bus (emulated or real)",
@@ -62,8 +71,6 @@ def register(sub) -> None:
     rt.add_argument("--sync-watchdog-ms", type=positive_float, default=None, metavar="MS",
                     help="configure the drives to fault after MS without a SYNC (default: 10 periods, 1 ms at 10 kHz, as a drive ships; "
                          "a shared machine that stalls for tens of ms needs more, see edcal bench)")
-    from rt_controller.telemetry.config import add_publisher_arguments
-
     add_publisher_arguments(p)
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--progress-lines", action="store_true", help="print progress as 'progress DONE TOTAL' lines on stdout (for a supervising program)")
@@ -86,8 +93,6 @@ class _Telemetry:
     """The loop's view of the publisher: the ring it writes into and one push per cycle."""
 
     def __init__(self, publisher, rows: int = 4096):
-        from rt_controller.telemetry.record import empty_records
-
         self.publisher = publisher
         self.records = empty_records(rows)
         push = publisher.push
@@ -96,14 +101,17 @@ class _Telemetry:
 
 
 def start_telemetry(args, meta: dict):
-    from rt_controller.config import load_section
-    from rt_controller.telemetry.config import TelemetryConfig, apply_publisher_arguments
-    from rt_controller.telemetry.publisher import TelemetryPublisher
-
     config = apply_publisher_arguments(TelemetryConfig.from_mapping(load_section("telemetry", args.controller_config)), args)
     if not config.enabled:
         return None
     return TelemetryPublisher.start(config, meta=meta)
+
+
+def connection_of(args) -> BusConnection:
+    """Where the drives are, from the command line (the channel and groups checked)."""
+    return BusConnection(args.interface, args.channel, bus_kwargs=bus_kwargs(args),
+                         groups=parse_groups(args.groups, len(split_channels(args.channel))),
+                         discover_timeout_s=args.discover_timeout, sync_watchdog_ms=args.sync_watchdog_ms)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -111,11 +119,10 @@ def run(args: argparse.Namespace) -> int:
         return run_torque_off(args)
     if args.duration is None:
         args.duration = DEFAULT_DURATION_S
-    from edcal.bus_run import run_over_bus
-    from edcal.runs import prepare_run
-
+    request = RunRequest(args.controller, args.scenario, args.duration, args.robot, args.controller_config, args.rate)
     # Validate everything (and learn the lumped values for the run header) before anything moves.
-    probe = prepare_run(args.controller, args.scenario, args.duration, args.robot, args.controller_config, args.rate, keep_records=False)
+    probe = request.prepare(keep_records=False)
+    connection = connection_of(args)
     meta = {
         "controller": args.controller,
         "scenario": args.scenario,
@@ -124,35 +131,13 @@ def run(args: argparse.Namespace) -> int:
         "description": probe.desc.name,
         "mode": "lockstep" if args.lockstep else "realtime",
     }
-    from edcal.bus_run import check_bus_budget, parse_groups, split_channels
-
     budget = check_bus_budget(args.interface, args.channel, probe.config.rate_hz, args.bitrate, args.data_bitrate, args.fd, args.force)
     publisher = start_telemetry(args, meta)
     telemetry = _Telemetry(publisher) if publisher is not None else None
     quiet = args.quiet or args.json == "-"
-    from rt_controller.lifecycle import LifecycleOptions
-
     options = LifecycleOptions(overrun_policy=args.overrun_policy, max_missing_feedback=args.max_missing_feedback, ramp_s=args.ramp)
-    kwargs = dict(
-        interface=args.interface,
-        channel=args.channel,
-        controller=args.controller,
-        scenario=args.scenario,
-        duration_s=args.duration,
-        robot=args.robot,
-        controller_config=args.controller_config,
-        rate_hz=args.rate,
-        lockstep=args.lockstep,
-        cpu=args.cpu,
-        rt_priority=args.rt_priority,
-        options=options,
-        telemetry=telemetry,
-        sync_watchdog_ms=args.sync_watchdog_ms,
-        discover_timeout_s=args.discover_timeout,
-        bus_kwargs=bus_kwargs(args),
-        budget=budget,
-        groups=parse_groups(args.groups, len(split_channels(args.channel))),
-    )
+    kwargs = dict(request=request, connection=connection, lockstep=args.lockstep, options=options,
+                  host=RealtimeHost(args.cpu, args.rt_priority), telemetry=telemetry, budget=budget)
     try:
         if args.progress_lines:
             out = sys.stdout.fileno()
@@ -198,8 +183,6 @@ def print_result(result: dict, args) -> None:
 
 
 def print_timing(c, result: dict) -> None:
-    from rich.table import Table
-
     t = Table(title=f"loop timing at {result['target_rate_hz']:.0f} Hz (achieved {result['rate_hz']:.0f} Hz)", show_edge=False)
     t.add_column("[us]")
     for col in ("p50", "p99", "p99.9", "max"):
@@ -215,10 +198,6 @@ def print_timing(c, result: dict) -> None:
 
 
 def run_torque_off(args) -> int:
-    from dualv.description import load_description
-    from edcal.commissioning import run_torque_off as commission
-    from rt_controller.config import load_controller_config
-
     desc = load_description(args.robot)
     rate = args.rate if args.rate is not None else load_controller_config("pd", args.controller_config).rate_hz
     publisher = start_telemetry(args, {"controller": "none (torque off)", "scenario": "commissioning", "rate_hz": rate,
@@ -229,15 +208,13 @@ def run_torque_off(args) -> int:
 
     def report(pose, q):
         if not quiet:
-            import math
-
             line = (f"x {pose[0] * 1e3:+8.3f} mm  y {pose[1] * 1e3:+8.3f} mm  alpha {math.degrees(pose[2]):+7.3f} deg   "
                     f"q [deg] " + " ".join(f"{math.degrees(v):+8.3f}" for v in q))
             os.write(err, line.encode() + b"\n")
 
     try:
-        result = commission(args.interface, args.channel, args.robot, rate, args.duration, telemetry=telemetry, report=report,
-                            cpu=args.cpu, discover_timeout_s=args.discover_timeout, bus_kwargs=bus_kwargs(args))
+        result = commission(connection_of(args), args.robot, rate, args.duration, telemetry=telemetry, report=report,
+                            host=RealtimeHost(cpu=args.cpu))
     finally:
         if publisher is not None:
             stats = publisher.close()

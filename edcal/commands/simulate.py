@@ -9,6 +9,8 @@ from rich.table import Table
 
 from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
 from edcal.runs import DEFAULT_DURATION_S, write_json
+from edcal.simulation import simulate
+from tools.recording import write_rrd
 from rt_controller.config import CONTROLLERS
 
 
@@ -47,8 +49,6 @@ def progress_bar(quiet: bool, stderr: bool = True) -> Progress:
 
 
 def simulate_with_progress(controller, scenario, args, label=None, keep_records=None):
-    from edcal.simulation import simulate
-
     keep = bool(getattr(args, "rrd", None) or getattr(args, "plots", None)) if keep_records is None else keep_records
     quiet = getattr(args, "quiet", False) or args.json == "-"
     with progress_bar(quiet) as bar:
@@ -101,8 +101,6 @@ def results_table(rows: dict[str, dict], title: str, lumped=None) -> Table:
 def run(args: argparse.Namespace) -> int:
     result, prepared = simulate_with_progress(args.controller, args.scenario, args)
     if args.rrd and prepared.records is not None:
-        from tools.recording import write_rrd
-
         write_rrd(prepared.records[: result["cycles"]], recording_meta(prepared, result), args.rrd)
         result["rrd"] = args.rrd
     if args.json:

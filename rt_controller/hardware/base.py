@@ -1,7 +1,21 @@
-"""What every hardware interface shares: the joint <-> drive scaling, and the interface itself.
+"""The hardware contract every hardware interface declares, and the joint <-> drive scaling.
 
-The conversions are :mod:`drivers.units` kernels, so the in-process simulation and a run over
-the bus quantize the same way.
+A hardware interface is what ros2_control calls a system component: a life cycle
+(``configure`` -> ``activate`` -> cyclic ``read``/``write`` -> ``deactivate`` -> ``close``)
+and, per cycle, ``read`` (this cycle's joint feedback: on a bus, send SYNC and collect the
+drives' samples) and ``write`` (the joint torque command, acting from the next cycle on).
+
+What can go wrong is declared in two neutral exceptions, whatever the hardware speaks:
+
+- :class:`FeedbackMissing`: this cycle's feedback did not (all) arrive in time; the loop
+  may go on from the last feedback (``held``) for a few cycles.
+- :class:`HardwareError`: the hardware cannot go on (a drive fault, a node that left the bus,
+  the bus itself); the loop stops and the life cycle disables what it still can.
+
+A CAN implementation translates its protocol's errors into these, so the loop and the life
+cycle never see a CANopen exception. The conversions of :class:`JointScaling` are
+:mod:`drivers.units` kernels, so the in-process simulation and a run over the bus quantize
+the same way.
 """
 
 from __future__ import annotations
@@ -11,6 +25,31 @@ import abc
 import numpy as np
 
 from drivers import units
+from user_errors import UserError
+
+
+class HardwareError(Exception):
+    """The hardware cannot go on; the message names what happened and what to do."""
+
+    @classmethod
+    def caused_by(cls, exc: BaseException) -> "HardwareError":
+        """This error for a protocol-level exception, named by its type so the report keeps
+        which fault it was (``DriveFault: drive 2 fault: EMCY 0x8611 ...``). A cause the user
+        can mend (a wrong channel, a node that is not there) stays a :class:`UserError`."""
+        kind = HardwareSetupError if isinstance(exc, UserError) and not issubclass(cls, UserError) else cls
+        err = kind(f"{type(exc).__name__}: {exc}")
+        err.__cause__ = exc
+        return err
+
+
+class HardwareSetupError(HardwareError, UserError):
+    """The hardware is not what the configuration says (a node missing, a wrong channel):
+    the command line reports it on one line, as any user error."""
+
+
+class FeedbackMissing(HardwareError):
+    """The feedback of this cycle did not all arrive before its deadline (a lost frame, a late
+    drive). The loop handles it per cycle; the life cycle never sees it."""
 
 
 class JointScaling:
@@ -33,32 +72,64 @@ class JointScaling:
     def to_wire(self, torque_nm, out_unm) -> None:
         units.joint_torque_to_wire(torque_nm, self.directions, out_unm)
 
+    def warm_up(self) -> None:
+        """Both conversions once: numba loads a kernel on its first call (milliseconds)."""
+        q = np.zeros(4)
+        self.to_joint(np.zeros(4, dtype=np.int64), np.zeros(4, dtype=np.int64), q, q.copy())
+        self.to_wire(q, np.zeros(4, dtype=np.int64))
+
 
 class HardwareInterface(abc.ABC):
-    """Life cycle and cyclic exchange of the four joints."""
+    """Life cycle and cyclic exchange of the four joints.
+
+    ``read`` and ``write`` are the cyclic path: no allocation, arrays are reused. Every stage
+    may raise :class:`HardwareError`; ``read`` also :class:`FeedbackMissing`.
+    """
 
     n_joints = 4
 
-    def configure(self) -> None:  # noqa: B027 - optional stage
-        """Find and configure the hardware (no motion)."""
+    def configure(self) -> None:  # noqa: B027 - a stage an implementation may not need
+        """Find and configure the hardware (no motion, actuators disabled)."""
 
     def activate(self) -> None:  # noqa: B027
         """Enable the actuators (torque possible from now on)."""
 
-    def deactivate(self) -> None:  # noqa: B027
-        """Command zero torque and disable the actuators."""
+    def enter_cyclic(self, deadline_s: float) -> None:  # noqa: B027
+        """From now on ``read`` waits at most ``deadline_s`` for a cycle's feedback (after the
+        slow configuration and enable steps, which have a generous deadline)."""
 
-    @abc.abstractmethod
-    def trigger(self) -> None:
-        """Start a cycle (SYNC): the drives latch their encoders and apply the last command."""
+    def leave_cyclic(self) -> None:  # noqa: B027
+        """Back to the generous deadline of the configuration steps."""
+
+    def warm_up(self) -> None:  # noqa: B027
+        """Load whatever the cyclic path compiles or caches on first use, before the first
+        deadline."""
 
     @abc.abstractmethod
     def read(self) -> tuple[np.ndarray, np.ndarray]:
-        """(q [rad], q_dot [rad/s]) sampled at the last trigger. Arrays are reused."""
+        """Start a cycle and return its feedback (q [rad], q_dot [rad/s]).
+
+        :raises FeedbackMissing: the feedback of this cycle did not all arrive in time.
+        :raises HardwareError: the hardware cannot go on.
+        """
+
+    @abc.abstractmethod
+    def held(self) -> tuple[np.ndarray, np.ndarray]:
+        """The last feedback received (after :class:`FeedbackMissing`: whatever did arrive,
+        the rest as before)."""
 
     @abc.abstractmethod
     def write(self, torque_nm: np.ndarray) -> None:
-        """Send the joint torque command [N m]; it acts from the next trigger on."""
+        """Send the joint torque command [N m]; it acts from the next cycle on.
+
+        :raises HardwareError: the hardware cannot go on.
+        """
+
+    def deactivate(self) -> None:  # noqa: B027
+        """Command zero torque and disable the actuators.
+
+        :raises HardwareError: when an actuator could not be confirmed disabled.
+        """
 
     def close(self) -> None:  # noqa: B027
         """Release resources."""

@@ -8,6 +8,10 @@ is the driver's lean path: ``read`` sends SYNC and collects the four TPDO2, ``wr
 four RPDO1. Units go through :class:`~rt_controller.hardware.base.JointScaling`, the same
 conversions as the in-process simulation.
 
+The CANopen errors of the driver never leave this module: a feedback deadline missed becomes
+:class:`~rt_controller.hardware.base.FeedbackMissing`, every other driver error a
+:class:`~rt_controller.hardware.base.HardwareError` named after it (``DriveFault: ...``).
+
 With several buses (a channel per drive group) there is one driver per bus: each cycle sends
 the SYNC on every bus first, then collects every bus's feedback, so all drives sample at
 (nearly) the same instant; joint j is node ``node_ids[j]`` wherever it is.
@@ -15,44 +19,54 @@ the SYNC on every bus first, then collects every bus's feedback, so all drives s
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from drivers.cia402.errors import DriveError
+from drivers.bus_budget import split_nodes
+from drivers.cia402.errors import DriveError, FeedbackTimeout
 from drivers.cia402.master import Cia402Master
 from drivers.cia402.setup import DriveSetup
-from rt_controller.hardware.base import HardwareInterface, JointScaling
+from drivers.cia402.statemachine import State, decode_state
+from rt_controller.hardware.base import FeedbackMissing, HardwareError, HardwareInterface, JointScaling
 
 
-class DeactivateError(DriveError):
+class DeactivateError(HardwareError):
     """The drives could not all be confirmed disabled at the end of a run."""
 
 
+@dataclass(frozen=True)
+class CanOptions:
+    """How the drives are reached and configured (everything but the bus and the rate)."""
+
+    node_ids: tuple = (1, 2, 3, 4)  # joint j is node node_ids[j]
+    #: node ids on each bus, in the order of the buses (default: the joints split evenly in order)
+    groups: list | None = None
+    #: lock-step: the emulator answers a SYNC once it has integrated, so every cycle waits long
+    lockstep: bool = True
+    #: deadline for the slow steps (configuration, enabling; every cycle in lock-step);
+    #: default 1.0 s in lock-step, 0.5 s in real time
+    feedback_timeout_s: float | None = None
+    discover_timeout_s: float = 10.0
+    heartbeat_ms: int = 100
+    #: the drives fault without a SYNC for this many nominal periods (their protection against
+    #: a dead controller); 10 periods = 1 ms at 10 kHz, as a drive ships
+    sync_watchdog_periods: int = 10
+    #: commissioning: the drives are configured and started but never enabled, and no command
+    #: frame (RPDO) is ever sent: only SYNC, to read the encoders
+    torque_off: bool = False
+    #: the frames of the cyclic exchange: classic, fd or fd-brs (CAN FD with bit-rate switching)
+    pdo_format: str = "classic"
+
+
 class CanHardware(HardwareInterface):
-    def __init__(
-        self,
-        bus,
-        scaling: JointScaling,
-        rate_hz: float,
-        node_ids=(1, 2, 3, 4),
-        lockstep: bool = True,
-        feedback_timeout_s: float | None = None,
-        discover_timeout_s: float = 10.0,
-        heartbeat_ms: int = 100,
-        sync_watchdog_periods: int = 10,
-        torque_off: bool = False,
-        groups=None,
-        pdo_format: str = "classic",
-    ):
-        """``bus``: one python-can bus, or a list of them with ``groups`` (the node ids on
-        each, default: the joints split evenly in order). ``torque_off``: commissioning; the
-        drives are configured and started but never enabled, and no command frame (RPDO) is
-        ever sent: only SYNC, to read the encoders. ``pdo_format``: the frames of the cyclic
-        exchange, ``classic``, ``fd`` or ``fd-brs`` (CAN FD with bit-rate switching)."""
+    def __init__(self, bus, scaling: JointScaling, rate_hz: float, options: CanOptions = CanOptions()):
+        """``bus``: one python-can bus, or a list of them (one per drive group, ``options.groups``)."""
+        o = options
+        node_ids, groups, lockstep, feedback_timeout_s = tuple(o.node_ids), o.groups, o.lockstep, o.feedback_timeout_s
         buses = list(bus) if isinstance(bus, (list, tuple)) else [bus]
         node_ids = tuple(node_ids)
         if groups is None:
-            from drivers.bus_budget import split_nodes
-
             groups = split_nodes(node_ids, len(buses)) if len(buses) > 1 else [node_ids]
         groups = [tuple(g) for g in groups]
         if len(groups) != len(buses):
@@ -60,16 +74,14 @@ class CanHardware(HardwareInterface):
         if sorted(n for g in groups for n in g) != sorted(node_ids):
             raise ValueError(f"the drive groups {groups} must hold each of the nodes {list(node_ids)} once")
         period_us = int(round(1e6 / rate_hz))
-        # The drives fault without a SYNC for this many nominal periods (their protection
-        # against a dead controller); 10 periods = 1 ms at 10 kHz, as a drive ships.
-        self.setup = DriveSetup(cycle_period_us=period_us, heartbeat_ms=heartbeat_ms, sync_watchdog_periods=int(sync_watchdog_periods))
+        self.setup = DriveSetup(cycle_period_us=period_us, heartbeat_ms=o.heartbeat_ms, sync_watchdog_periods=int(o.sync_watchdog_periods))
         if feedback_timeout_s is None:
             # Generous while configuring and enabling (and for every cycle in lock-step, where
             # the emulator answers when it has integrated). A real-time run switches to a
             # deadline of about a period with enter_cyclic() once the drives are enabled.
             feedback_timeout_s = 1.0 if lockstep else 0.5
         self.slow_feedback_timeout_s = feedback_timeout_s
-        self.masters = [Cia402Master(b, g, setup=self.setup, feedback_timeout_s=feedback_timeout_s, pdo_format=pdo_format)
+        self.masters = [Cia402Master(b, g, setup=self.setup, feedback_timeout_s=feedback_timeout_s, pdo_format=o.pdo_format)
                         for b, g in zip(buses, groups)]
         self.master = self.masters[0]
         self.groups = groups
@@ -80,36 +92,40 @@ class CanHardware(HardwareInterface):
         self.position_counts = np.zeros(len(node_ids), dtype=np.int64)
         self.velocity_counts_per_s = np.zeros(len(node_ids), dtype=np.int64)
         self.scaling = scaling
-        self.discover_timeout_s = discover_timeout_s
+        self.discover_timeout_s = o.discover_timeout_s
         self.q = np.zeros(len(node_ids))
         self.q_dot = np.zeros(len(node_ids))
         self.torque_unm = np.zeros(len(node_ids), dtype=np.int64)
         self.discovered: dict = {}
         self.active = False
-        self.torque_off = torque_off
+        self.torque_off = o.torque_off
         self.command_frames_sent = 0  # RPDOs handed to the bus by write()
 
     # -- life cycle ---------------------------------------------------------------------
     def configure(self) -> None:
-        self.discovered = {}
-        for m in self.masters:
-            self.discovered.update(m.discover(self.discover_timeout_s))
-        for m in self.masters:
-            m.configure()
-        for m in self.masters:
-            m.start()
+        try:
+            self.discovered = {}
+            for m in self.masters:
+                self.discovered.update(m.discover(self.discover_timeout_s))
+            for m in self.masters:
+                m.configure()
+            for m in self.masters:
+                m.start()
+        except DriveError as exc:
+            raise HardwareError.caused_by(exc) from exc
 
     def activate(self) -> None:
         if self.torque_off:
             return  # commissioning: never enable
-        from drivers.cia402.statemachine import State, decode_state
-
-        for m in self.masters:
-            m.refresh_statuswords()
-            if any(decode_state(int(s)) in (State.FAULT, State.FAULT_REACTION_ACTIVE) for s in m.statusword):
-                m.fault_reset()
-        for m in self.masters:
-            m.enable()
+        try:
+            for m in self.masters:
+                m.refresh_statuswords()
+                if any(decode_state(int(s)) in (State.FAULT, State.FAULT_REACTION_ACTIVE) for s in m.statusword):
+                    m.fault_reset()
+            for m in self.masters:
+                m.enable()
+        except DriveError as exc:
+            raise HardwareError.caused_by(exc) from exc
         self.active = True
 
     def deactivate(self) -> None:
@@ -122,9 +138,8 @@ class CanHardware(HardwareInterface):
         """
         self.active = False
         # The disable steps cycle back to back, not on the control period: on a physical bus
-        # the SYNC then waits behind the RPDOs just sent, longer than a period's deadline
-        # (1055 us for a 1250 us period at 800 Hz on 1 Mbit/s classic CAN).
-        self.enter_cyclic(self.slow_feedback_timeout_s)
+        # the SYNC then waits behind the RPDOs just sent, longer than a period's deadline.
+        self.leave_cyclic()
         failures = []
         for m in self.masters:
             if not self.torque_off:
@@ -144,23 +159,25 @@ class CanHardware(HardwareInterface):
                                   "OPERATIONAL or by its SYNC watchdog)")
 
     # -- cyclic ---------------------------------------------------------------------------
-    def trigger(self) -> None:
-        # The SYNC leaves at the start of read(): the driver sends it and then collects.
-        pass
-
     def read(self):
-        if self._single:
-            m = self.master
-            m.read()
-            self.scaling.to_joint(m.position_counts, m.velocity_counts_per_s, self.q, self.q_dot)
-            return self.q, self.q_dot
-        for m in self.masters:
-            m.send_sync()
+        """SYNC on every bus, then every bus's feedback."""
         try:
+            if self._single:
+                m = self.master
+                m.read()
+                self.scaling.to_joint(m.position_counts, m.velocity_counts_per_s, self.q, self.q_dot)
+                return self.q, self.q_dot
             for m in self.masters:
-                m.collect()
-        finally:
-            self._gather()
+                m.send_sync()
+            try:
+                for m in self.masters:
+                    m.collect()
+            finally:
+                self._gather()
+        except FeedbackTimeout as exc:
+            raise FeedbackMissing(str(exc)) from exc
+        except DriveError as exc:
+            raise HardwareError.caused_by(exc) from exc
         self.scaling.to_joint(self.position_counts, self.velocity_counts_per_s, self.q, self.q_dot)
         return self.q, self.q_dot
 
@@ -178,7 +195,7 @@ class CanHardware(HardwareInterface):
         return self.position_counts.copy()
 
     def held(self):
-        """The last feedback received (after a FeedbackTimeout: the joints that answered are
+        """The last feedback received (after FeedbackMissing: the joints that answered are
         fresh, the others keep their previous values)."""
         if self._single:
             m = self.master
@@ -189,26 +206,30 @@ class CanHardware(HardwareInterface):
         return self.q, self.q_dot
 
     def warm_up(self) -> None:
-        """The unit conversions of the cyclic path, once (numba loads them on first call)."""
-        self.scaling.to_wire(np.zeros(len(self.q)), np.zeros(len(self.q), dtype=np.int64))
+        self.scaling.warm_up()
 
-    def enter_cyclic(self, feedback_timeout_s: float) -> None:
-        """Switch to the cyclic deadline (after the slow configuration and enable steps)."""
+    def enter_cyclic(self, deadline_s: float) -> None:
         for m in self.masters:
-            m.feedback_timeout_s = feedback_timeout_s
+            m.feedback_timeout_s = deadline_s
+
+    def leave_cyclic(self) -> None:
+        self.enter_cyclic(self.slow_feedback_timeout_s)
 
     def write(self, torque_nm) -> None:
         if self.torque_off:
             return  # commissioning: no RPDO, ever
         self.scaling.to_wire(torque_nm, self.torque_unm)
-        if self._single:
-            self.master.write(self.torque_unm)
-        else:
-            tq = self.torque_unm
-            for j, (g, i) in enumerate(self._joint_src):
-                self.masters[g].torque_unm[i] = tq[j]
-            for m in self.masters:
-                m.write()
+        try:
+            if self._single:
+                self.master.write(self.torque_unm)
+            else:
+                tq = self.torque_unm
+                for j, (g, i) in enumerate(self._joint_src):
+                    self.masters[g].torque_unm[i] = tq[j]
+                for m in self.masters:
+                    m.write()
+        except DriveError as exc:
+            raise HardwareError.caused_by(exc) from exc
         self.command_frames_sent += len(self.torque_unm)
 
     def counters(self) -> dict:

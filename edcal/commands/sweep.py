@@ -1,8 +1,9 @@
-"""Parameter sweeps of the in-process closed loop: how the paper's tuning procedure
-(trial and error on the closed loop, section 5.3) was carried out for lambda, sigma and K.
+"""``edcal sweep``: parameter sweeps of the in-process closed loop, the way the paper's tuning
+procedure (trial and error on the closed loop, section 5.3) was carried out for lambda, sigma
+and K (docs/tuning.md).
 
-    python -m tools.sweep --controller dcal --set common.lambda=10,40,140,600 [--set common.sigma=1e5]
-                          [--scenario nominal] [--duration 20] [--json PATH]
+    edcal sweep --controller dcal --set common.lambda=10,40,140,600 [--set common.sigma=1e5]
+                [--scenario nominal] [--duration 20] [--json PATH]
 
 Every combination of the --set values is simulated; the table gives the criteria (eq. 53-54),
 the estimates after 5 s and at the end, the torque RMS and the torque chatter (RMS of the change
@@ -13,13 +14,28 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 
 import numpy as np
-from rich.console import Console
 from rich.table import Table
 
+from edcal.commands._common import add_controller_config_argument, console, positive_float
+from edcal.runs import write_json
 from edcal.simulation import simulate
+from rt_controller.config import CONTROLLERS
+
+
+def register(sub) -> None:
+    p = sub.add_parser("sweep", help="sweep configuration values over in-process runs (tuning)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--controller", choices=CONTROLLERS, default="dcal", help="control law (default: dcal)")
+    p.add_argument("--scenario", choices=("nominal", "payload"), default="nominal")
+    p.add_argument("--duration", type=positive_float, default=20.0, metavar="S", help="seconds of trajectory per run (default 20)")
+    p.add_argument("--set", dest="sets", type=parse_set, action="append", default=[], metavar="KEY=V1,V2",
+                   help="configuration key and values to sweep (repeatable); adaptation.gain takes diagonals as K1:K2, "
+                        "e.g. adaptation.gain=1:0.02,10:0.2")
+    add_controller_config_argument(p)
+    p.add_argument("--json", metavar="PATH", help="write the rows as JSON ('-' for stdout)")
+    p.set_defaults(func=run)
 
 
 def parse_set(text: str) -> tuple[str, list]:
@@ -42,25 +58,19 @@ def parse_set(text: str) -> tuple[str, list]:
     return key.strip(), out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--controller", choices=("pd", "dcal", "edcal"), default="dcal")
-    ap.add_argument("--scenario", choices=("nominal", "payload"), default="nominal")
-    ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--set", dest="sets", type=parse_set, action="append", default=[], metavar="KEY=V1,V2", help="configuration key and values to sweep (repeatable); adaptation.gain takes diagonals as K1:K2, e.g. adaptation.gain=1:0.02,10:0.2")
-    ap.add_argument("--controller-config", metavar="PATH")
-    ap.add_argument("--json", metavar="PATH", help="write the rows as JSON")
-    args = ap.parse_args(argv)
+def run(args: argparse.Namespace) -> int:
     keys = [k for k, _ in args.sets]
     rows = []
-    console = Console(highlight=False, markup=False, width=max(120, Console().width))
+    out = console()
+    quiet = args.json == "-"
     combos = list(itertools.product(*[v for _, v in args.sets])) or [()]
     for n, combo in enumerate(combos, 1):
         overrides = dict(zip(keys, combo))
-        console.print(f"[{n}/{len(combos)}] {args.controller} {overrides}", style="dim")
-        res, run = simulate(args.controller, args.scenario, args.duration, controller_config=args.controller_config, overrides=overrides)
-        rec = run.records
-        k5 = min(len(rec) - 1, int(5.0 * run.config.rate_hz))
+        if not quiet:
+            out.print(f"[{n}/{len(combos)}] {args.controller} {overrides}", style="dim")
+        res, prepared = simulate(args.controller, args.scenario, args.duration, controller_config=args.controller_config, overrides=overrides)
+        rec = prepared.records
+        k5 = min(len(rec) - 1, int(5.0 * prepared.config.rate_hz))
         rows.append({
             "overrides": overrides,
             "rmse_xy_m": res["rmse_xy_m"],
@@ -72,6 +82,10 @@ def main(argv=None) -> int:
             "max_abs_joint_error_rad": res["max_abs_joint_error_rad"],
             "stable": res["stable"],
         })  # fmt: skip
+    if args.json:
+        write_json(args.json, rows)
+    if quiet:
+        return 0
     t = Table(title=f"{args.controller}, {args.scenario}, {args.duration:g} s", show_edge=False)
     for col in [*keys, "RMSE_xy [m]", "RMSE_a [deg]", "theta@5s", "theta end", "tau RMS", "chatter", "stable"]:
         t.add_column(col, justify="right")
@@ -86,12 +100,5 @@ def main(argv=None) -> int:
             f"{r['torque_chatter_nm']:.3f}",
             "yes" if r["stable"] else "NO",
         )
-    console.print(t)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(rows, fh, indent=1)
+    out.print(t)
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

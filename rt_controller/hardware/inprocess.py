@@ -1,0 +1,66 @@
+"""The in-process hardware: the emulated robot's plant called directly, with the bus's
+quantization (encoder counts, counts/s, micro N m) and the bus's one-period delay, but no bus.
+
+It stands beside the CAN hardware (ros2_control's mock hardware beside the real one): the same
+contract, so the in-process simulation runs the same loop and the same cycle step as a run over
+the bus. The plant is any object with the emulated plant's two calls (``sync`` and ``failed``);
+the controller side never imports the emulator.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from rt_controller.hardware.base import HardwareError, HardwareInterface, JointScaling
+
+
+class SyncedPlant(Protocol):
+    """What this hardware needs of a plant."""
+
+    feedback: object  # the samples of the last SYNC: position_counts, velocity_counts_per_s
+
+    def sync(self, torque_unm: np.ndarray, enabled: np.ndarray):
+        """One SYNC: apply the commands received since the last one, advance one period,
+        sample; returns the new feedback."""
+
+    @property
+    def failed(self) -> bool:
+        """True once the mechanism left its reachable workspace (integration stopped)."""
+
+
+class InProcessHardware(HardwareInterface):
+    """Drives that are always operation-enabled, talking to ``plant`` without CAN.
+
+    ``read`` is the SYNC: the plant applies the command written in the previous cycle,
+    integrates one period and samples, as the drives do at a SYNC on the bus.
+    """
+
+    def __init__(self, plant: SyncedPlant, scaling: JointScaling):
+        self.plant = plant
+        self.scaling = scaling
+        self.pending_unm = np.zeros(4, dtype=np.int64)
+        self.enabled = np.ones(4, dtype=np.bool_)
+        self.q = np.zeros(4)
+        self.q_dot = np.zeros(4)
+
+    def deactivate(self) -> None:
+        self.pending_unm[:] = 0
+        self.enabled[:] = False
+
+    def warm_up(self) -> None:
+        self.scaling.warm_up()
+
+    def read(self):
+        fb = self.plant.sync(self.pending_unm, self.enabled)
+        if self.plant.failed:
+            raise HardwareError("the robot left its reachable workspace (the plant stopped integrating)")
+        self.scaling.to_joint(fb.position_counts, fb.velocity_counts_per_s, self.q, self.q_dot)
+        return self.q, self.q_dot
+
+    def held(self):
+        return self.q, self.q_dot
+
+    def write(self, torque_nm) -> None:
+        self.scaling.to_wire(torque_nm, self.pending_unm)
