@@ -16,9 +16,10 @@ import argparse
 import itertools
 
 import numpy as np
+from rich.console import Console
 from rich.table import Table
 
-from edcal.commands._common import add_controller_config_argument, console, positive_float
+from edcal.commands._common import add_controller_config_argument, positive_float
 from edcal.runs import write_json
 from edcal.simulation import simulate
 from rt_controller.config import CONTROLLERS
@@ -61,7 +62,8 @@ def parse_set(text: str) -> tuple[str, list]:
 def run(args: argparse.Namespace) -> int:
     keys = [k for k, _ in args.sets]
     rows = []
-    out = console()
+    # wide enough for every column even when the output is not a terminal
+    out = Console(highlight=False, markup=False, width=max(120, Console().width))
     quiet = args.json == "-"
     combos = list(itertools.product(*[v for _, v in args.sets])) or [()]
     for n, combo in enumerate(combos, 1):
