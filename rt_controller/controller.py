@@ -89,8 +89,6 @@ class Controller(CycleController):
     def warm_up(self) -> None:
         """Run the step kernels once on scratch data, so that numba's compilation or cache
         load (milliseconds) happens now and not in the first cycles of a real-time run."""
-        from rt_controller.telemetry.record import empty_records
-
         saved = (self.theta_hat.copy(), self.metrics.copy(), self.torque.copy(), self.bad_steps)
         scratch = empty_records(1)
         records, self.records = self.records, scratch
