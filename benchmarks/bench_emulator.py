@@ -63,7 +63,7 @@ def log(msg: str) -> None:
 
 def stall_floor(seconds: float) -> dict:
     """Time a busy loop loses to the machine (preemption, hypervisor, interrupts)."""
-    from rt_controller.stall_probe import busy_loop_floor
+    from host.stall_probe import busy_loop_floor
 
     return busy_loop_floor(seconds)
 

@@ -18,6 +18,8 @@ import numpy as np
 
 from dualv.description import load_description
 from dualv.trajectory import build_trajectory
+from edcal.simulation import simulate
+from host.stall_probe import measure_floor
 from plant_emulator.plant import Plant
 from rt_controller.config import load_controller_config
 from rt_controller.controller import Controller
@@ -26,8 +28,6 @@ from rt_controller.telemetry.record import empty_records
 
 def stall_floor(seconds: float = 1.0) -> dict:
     """Fraction of a busy loop's time lost in gaps > 10 us, and gaps > 100 us per second."""
-    from rt_controller.stall_probe import measure_floor
-
     return measure_floor(seconds)
 
 
@@ -89,8 +89,6 @@ def bench_trajectory(runs: int) -> dict:
 
 
 def bench_simulation(runs: int) -> dict:
-    from edcal.simulation import simulate
-
     simulate("edcal", "nominal", 1.0, keep_records=False)  # compile
     out = {}
     for kind in ("dcal", "edcal"):

@@ -52,7 +52,7 @@ BUSY_POLL_US = {"block": 0, "busy": 200, "poll": 0}
 
 def stall_floor(seconds: float) -> dict:
     """Time a busy loop loses to the machine (preemption, hypervisor, interrupts)."""
-    from rt_controller.stall_probe import busy_loop_floor
+    from host.stall_probe import busy_loop_floor
 
     return busy_loop_floor(seconds)
 

@@ -21,9 +21,14 @@ import os
 import tempfile
 from pathlib import Path
 
+from rich.table import Table
+
+from edcal.bus_run import run_over_bus
 from edcal.children import Child, edcal_argv
 from edcal.commands._common import console, positive_float
 from edcal.runs import write_json
+from host.stall_probe import floor_from_gaps, probe_cpus, union_of_gaps
+from rt_controller.lifecycle import LifecycleOptions
 
 
 def register(sub) -> None:
@@ -42,9 +47,6 @@ def _cpus():
 
 
 def _closed_loop(controller: str, duration: float, lockstep: bool, emu_cpu, ctl_cpu, work: Path) -> dict:
-    from edcal.bus_run import run_over_bus
-    from rt_controller.lifecycle import LifecycleOptions
-
     channel = f"bench{os.getpid() % 100000}{'l' if lockstep else 'r'}"
     argv = edcal_argv("emulate", "--interface", "uvcan", "--channel", channel, "--quiet", "--json", str(work / f"emu-{channel}.json"))
     if lockstep:
@@ -59,8 +61,6 @@ def _closed_loop(controller: str, duration: float, lockstep: bool, emu_cpu, ctl_
 
 
 def _floor(traces_before, traces_after, work_us: float) -> dict:
-    from rt_controller.stall_probe import floor_from_gaps, union_of_gaps
-
     def one(traces):
         t = traces[0]
         single = floor_from_gaps(t[1], t[2], t[3], 10000.0, 30.0)
@@ -82,8 +82,6 @@ def _floor(traces_before, traces_after, work_us: float) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rt_controller.stall_probe import probe_cpus
-
     emu_cpu, ctl_cpu = _cpus()
     cpus = [ctl_cpu] + ([emu_cpu] if emu_cpu is not None else [])
     work = Path(tempfile.mkdtemp(prefix="edcal-bench-"))
@@ -115,8 +113,6 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, out)
     if args.json != "-":
-        from rich.table import Table
-
         c.print(f"floor: {floor['stall_pct']:.2f} % of a busy loop lost to stalls on the controller's CPU, {floor['stalls_over_100us_per_s']:.0f} stalls > 100 us per second "
                 f"(longest {floor['longest_stall_us'] / 1e3:.1f} ms); a 10 kHz loop with 30 us of work would miss {floor['deadline_miss_pct']:.3f} % of its deadlines there, "
                 f"one waiting for both CPUs with the loop's {busy:.0f} us of work {floor['loop']['deadline_miss_pct']:.3f} %")  # fmt: skip

@@ -1,6 +1,6 @@
 """``edcal doctor``: is this host ready to hold a 10 kHz loop over SocketCAN?
 
-Runs the checks of :mod:`rt_controller.host_check` (kernel preemption, real-time and
+Runs the checks of :mod:`host.checks` (kernel preemption, real-time and
 memory-lock limits, SCHED_FIFO and mlockall trials on a throwaway process, RT
 throttling, isolated and tickless CPUs, governor, SMT, clocksource, CAN kernel support,
 vcan, the CAN interfaces) and prints each with what was found and the command that fixes
@@ -12,8 +12,11 @@ from __future__ import annotations
 import argparse
 import json
 
-from user_errors import UserError
-from rt_controller.host_check import (
+from rich.console import Console
+from rich.table import Table
+from rich.text import Text
+
+from host.checks import (
     DEFAULT_RT_PRIORITY,
     FAIL,
     NA,
@@ -24,6 +27,7 @@ from rt_controller.host_check import (
     SystemReader,
     run_checks,
 )
+from user_errors import UserError
 
 _STYLE = {OK: "green", WARN: "yellow", FAIL: "red bold", NA: "dim"}
 
@@ -69,10 +73,6 @@ def options_from_args(args: argparse.Namespace) -> Options:
 
 
 def print_report(report: HostReport, console) -> None:
-    from rich.table import Table
-
-    from rich.text import Text
-
     table = Table(title="edcal doctor: real-time host check", title_justify="left", show_lines=True)
     table.add_column("check", no_wrap=True)
     table.add_column("status", no_wrap=True)
@@ -100,7 +100,5 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report.to_dict(), indent=2))
     else:
-        from rich.console import Console
-
         print_report(report, Console())
     return 0 if report.ready else 1

@@ -10,6 +10,7 @@ this floor on this machine; its own misses are reported as a ratio to it.
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 import time
 
@@ -165,8 +166,6 @@ def _probe_child(conn, duration_s, gap_us, cpu, start_at_ns):
 def probe_cpus(cpus, duration_s: float = 2.0, gap_us: float = 10.0):
     """Probe several CPUs at once (one process each, this one on ``cpus[0]``): the traces of
     a loop spread over processes, which stalls when any of them does."""
-    import multiprocessing as mp
-
     ctx = mp.get_context("spawn")
     start_at = time.perf_counter_ns() + int(1.5e9)  # time for the children to start
     children = []
