@@ -14,6 +14,7 @@ import numpy as np
 
 from edcal.cli import main
 from rt_controller.telemetry.publisher import TelemetryPublisher
+from rt_controller.telemetry.record import empty_records
 from tools.recording import read_rrd
 
 META = {"controller": "dcal", "scenario": "nominal", "rate_hz": 10000.0, "theta_lumped": [2.111, 0.016865]}
@@ -35,8 +36,6 @@ def _finish(proc: subprocess.Popen, timeout: float = 60) -> tuple[int, str, str]
 
 
 def _records(n: int):
-    from rt_controller.telemetry.record import empty_records
-
     r = empty_records(n)
     r["cycle"] = np.arange(n)
     r["time"] = r["cycle"] * 1e-4

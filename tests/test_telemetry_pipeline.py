@@ -8,6 +8,7 @@ reaped), bridge sessions are closed when ``run`` returns.
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import signal
 import socket
@@ -17,8 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
+from rerun.chunk import RrdReader
 
-from rt_controller.telemetry.config import BridgeEndpoints, TelemetryConfig, make_zenoh_config
+from rt_controller.telemetry.config import BridgeEndpoints, TelemetryConfig, available_cpus, make_zenoh_config
 from rt_controller.telemetry.publisher import TelemetryPublisher
 from rt_controller.telemetry.record import CYCLE_DTYPE, empty_records
 from tools import rerun_schema as S
@@ -77,8 +80,6 @@ def push_paced(pub: TelemetryPublisher, recs: np.ndarray, rows_per_ms: int = 10)
 
 def per_entity_cycles(path: Path) -> dict[str, np.ndarray]:
     """Cycle values of every row of every entity, read with the SDK directly (not read_rrd)."""
-    from rerun.chunk import RrdReader
-
     out: dict[str, list] = {}
     for ch in RrdReader(path).stream():
         rb = ch.to_record_batch()
@@ -192,8 +193,6 @@ def _sockets(inodes: set[str], table: str, listening_only: bool) -> list[tuple[s
 
 
 def _is_loopback(ip: str) -> bool:
-    import ipaddress
-
     addr = ipaddress.ip_address(ip)
     mapped = getattr(addr, "ipv4_mapped", None)
     return addr.is_loopback or (mapped is not None and mapped.is_loopback)
@@ -205,8 +204,6 @@ def _port_free(port: int) -> bool:
 
 
 def test_default_zenoh_session_listens_on_loopback_only_and_does_not_scout():
-    import zenoh
-
     cfg = TelemetryConfig()
     if not _port_free(7461):
         pytest.skip("port 7461 (the default) is in use on this machine")
@@ -359,8 +356,6 @@ def test_in_process_producer_can_wait_for_room_so_nothing_is_lost(endpoint, tmp_
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
 def test_publisher_process_moves_off_the_cpu_the_loop_pins_itself_to(endpoint):
-    from rt_controller.telemetry.config import available_cpus
-
     cpus = sorted(os.sched_getaffinity(0))
     if set(cpus) != available_cpus():
         pytest.skip("the test process is already pinned to some CPUs")

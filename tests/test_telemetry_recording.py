@@ -7,13 +7,15 @@ import subprocess
 
 import numpy as np
 import pytest
+from rerun.chunk import RrdReader
 
 from user_errors import UserError
 from rt_controller.telemetry import wire
 from rt_controller.telemetry.record import CYCLE_DTYPE, empty_records
+from tools import recording as rec
 from tools import rerun_schema as S
+from tools.loss_accounting import LossAccounting
 from tools.recording import read_rrd, rerun_executable, write_rrd
-from tools.rerun_bridge import LossAccounting
 
 META = {"controller": "dcal", "scenario": "payload", "rate_hz": 10000.0, "theta_lumped": [6.111, 0.041865]}
 
@@ -52,8 +54,6 @@ def test_recording_passes_rerun_verify_and_has_the_documented_entities(tmp_path)
     assert exe is not None
     res = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
-    from rerun.chunk import RrdReader
-
     rows: dict[str, int] = {}
     for ch in RrdReader(path).stream():
         if not ch.is_static:
@@ -73,8 +73,6 @@ def test_derived_error_entities_are_pose_minus_desired_in_mm_and_deg(tmp_path):
     recs["pose_d"][:, 1] = 2e-3  # e_y = -2 mm
     recs["pose"][:, 2] = np.radians(0.5)  # e_alpha = +0.5 deg
     path = write_rrd(recs, META, tmp_path / "e.rrd")
-    from rerun.chunk import RrdReader
-
     vals = {}
     for ch in RrdReader(path).stream():
         ep = ch.entity_path.lstrip("/")
@@ -148,8 +146,6 @@ def test_series_names_match_field_widths():
 
 
 def test_rerun_analytics_are_turned_off_through_rerun_own_switch(tmp_path, monkeypatch):
-    import tools.recording as rec
-
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "cfg"))
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
     assert rec.disable_rerun_analytics() is True

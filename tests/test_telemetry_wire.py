@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 
 import numpy as np
@@ -10,8 +11,17 @@ import pytest
 from user_errors import ConfigError
 from rt_controller.telemetry import ring as R
 from rt_controller.telemetry import wire
-from rt_controller.telemetry.config import BridgeEndpoints, TelemetryConfig, endpoint_is_local, zenoh_config_json
+from rt_controller.telemetry.config import (
+    BridgeEndpoints,
+    TelemetryConfig,
+    add_publisher_arguments,
+    apply_publisher_arguments,
+    endpoint_is_local,
+    zenoh_config_json,
+)
 from rt_controller.telemetry.record import CYCLE_DTYPE, empty_records
+from rt_controller.telemetry.wire import BatchHeader
+from tools.loss_accounting import LossAccounting
 
 
 def _rows(n: int, first: int = 0) -> np.ndarray:
@@ -191,10 +201,6 @@ def test_block_push_stores_what_fits():
 
 
 def test_command_line_overrides_of_the_publisher_config():
-    import argparse
-
-    from rt_controller.telemetry.config import add_publisher_arguments, apply_publisher_arguments
-
     p = argparse.ArgumentParser()
     add_publisher_arguments(p)
     base = TelemetryConfig()
@@ -209,11 +215,6 @@ def test_command_line_overrides_of_the_publisher_config():
 
 
 def test_cycles_the_controller_skipped_are_not_counted_as_loss():
-    import numpy as np
-
-    from rt_controller.telemetry.wire import BatchHeader
-    from tools.rerun_bridge import LossAccounting
-
     def header(seq, dropped=0):
         return BatchHeader(version=1, header_size=64, schema_hash=0, run_id=1, batch_seq=seq, first_cycle=0, count=0, row_size=380, ring_dropped=dropped)
 

@@ -7,21 +7,18 @@ rows and writes each block with one ``rr.send_columns`` per entity
 (:class:`tools.recording.RecordingWriter`) to a ``.rrd`` file, a live viewer, a loopback gRPC
 server, or several of them.
 
-Loss accounting (:class:`LossAccounting`): a gap in the batch sequence numbers is a batch lost
-between publisher and bridge; a gap in the cycle numbers is a cycle that never reached the
-bridge (lost batch, or dropped at the controller's ring, which the batch header reports
-separately). The bridge records one run: batches of another run id (a restarted controller)
-are counted and ignored.
+Loss accounting: :class:`tools.loss_accounting.LossAccounting`. The bridge records one run:
+batches of another run id (a restarted controller) are counted and ignored. The options and
+helpers of the commands that run a bridge are in :mod:`tools.bridge_cli`.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -39,109 +36,11 @@ from rt_controller.telemetry.wire import (
     schema_hash,
     telemetry_key,
 )
+from tools.loss_accounting import LossAccounting
+from tools.recording import RecordingWriter, open_recording
+from user_errors import UserError
 
 log = logging.getLogger("edcal.bridge")
-
-
-@dataclass
-class LossAccounting:
-    """Counts what arrived and what is missing, from batch and cycle sequence numbers."""
-
-    batches: int = 0
-    rows: int = 0
-    first_batch_seq: int | None = None
-    last_batch_seq: int | None = None
-    first_cycle: int | None = None
-    last_cycle: int | None = None
-    batch_gaps: int = 0  # gap events in the batch sequence
-    batches_missing: int = 0  # batches never received (incl. trailing ones known from the end header)
-    cycle_gaps: int = 0  # gap events in the cycle sequence that are telemetry loss
-    cycles_missing: int = 0  # cycles published but never received
-    cycles_skipped: int = 0  # cycles the controller did not run (overrun policy "skip"): no row, no loss
-    out_of_order: int = 0  # batches older than one already received (ignored)
-    ring_dropped: int = 0  # rows the controller's ring dropped (from the batch headers)
-    malformed: int = 0  # samples that were not valid batches
-    other_run: int = 0  # batches of another run id (ignored)
-    expected_last_batch_seq: int | None = None  # from the final run header
-
-    def observe(self, header: BatchHeader, cycles: np.ndarray) -> bool:
-        """Account for one batch; ``False`` if it must be ignored (duplicate/out of order)."""
-        seq = header.batch_seq
-        if self.last_batch_seq is not None and seq <= self.last_batch_seq:
-            self.out_of_order += 1
-            return False
-        contiguous = True
-        if self.last_batch_seq is None:
-            self.first_batch_seq = seq
-        elif seq > self.last_batch_seq + 1:
-            contiguous = False
-            self.batch_gaps += 1
-            self.batches_missing += seq - self.last_batch_seq - 1
-        self.last_batch_seq = seq
-        self.batches += 1
-        self.rows += len(cycles)
-        dropped_here = max(0, header.ring_dropped - self.ring_dropped)  # rows the ring lost since the last batch
-        self.ring_dropped = max(self.ring_dropped, header.ring_dropped)
-        if len(cycles):
-            # A gap in the cycle numbers is loss only where rows were published and not
-            # received (a gap across missing batches, rows the ring dropped); inside
-            # contiguous batches it is cycles the controller skipped after an overrun.
-            steps = np.diff(cycles)
-            inner = steps[steps > 1] - 1
-            prev = self.last_cycle
-            boundary = int(cycles[0] - prev - 1) if prev is not None and cycles[0] > prev + 1 else 0
-            lost = boundary if not contiguous else 0
-            skippable = (0 if not contiguous else boundary) + int(inner.sum())
-            from_drops = min(dropped_here, skippable)
-            lost += from_drops
-            if lost:
-                self.cycle_gaps += 1
-                self.cycles_missing += lost
-            self.cycles_skipped += skippable - from_drops
-            if self.first_cycle is None:
-                self.first_cycle = int(cycles[0])
-            self.last_cycle = int(cycles[-1])
-        return True
-
-    def finish(self) -> None:
-        """Count trailing batches the end-of-run header says were sent but never arrived."""
-        exp = self.expected_last_batch_seq
-        if exp is not None and (self.last_batch_seq is None or exp > self.last_batch_seq):
-            last = -1 if self.last_batch_seq is None else self.last_batch_seq
-            self.batch_gaps += 1
-            self.batches_missing += exp - last
-            self.expected_last_batch_seq = exp
-
-    @property
-    def lost(self) -> bool:
-        return bool(self.batches_missing or self.cycles_missing or self.ring_dropped)
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["lost"] = self.lost
-        d["summary"] = self.summary()
-        return d
-
-    def summary(self) -> str:
-        if not self.batches:
-            return "no telemetry received"
-        parts = [f"{self.rows} cycles ({self.first_cycle}..{self.last_cycle}) in {self.batches} batches"]
-        if self.lost:
-            parts.append(
-                f"LOSS: {self.batches_missing} batches missing in {self.batch_gaps} gaps, "
-                f"{self.cycles_missing} cycles missing in {self.cycle_gaps} gaps, "
-                f"{self.ring_dropped} rows dropped at the controller's ring"
-            )
-        else:
-            parts.append("nothing lost")
-        if self.cycles_skipped:
-            parts.append(f"{self.cycles_skipped} cycles skipped by the controller after overruns (not run, so not published)")
-        if self.first_batch_seq:
-            parts.append(f"joined late at batch {self.first_batch_seq}")
-        if self.out_of_order or self.malformed or self.other_run:
-            parts.append(f"ignored: {self.out_of_order} out of order, {self.malformed} malformed, "
-                         f"{self.other_run} of another run")
-        return "; ".join(parts)
 
 
 @dataclass
@@ -327,8 +226,6 @@ class TelemetryBridge:
     def _open_stream(self) -> None:
         if self._rec is not None:
             return
-        from tools.recording import open_recording
-
         if self.rrd is not None:
             self.rrd.parent.mkdir(parents=True, exist_ok=True)
         meta = self.meta or {"robot": self.robot, "run_id": self._run_id if self._run_id is not None else "live"}
@@ -338,8 +235,6 @@ class TelemetryBridge:
     def _ensure_writer(self) -> None:
         if self._writer is not None:
             return
-        from tools.recording import RecordingWriter
-
         self._open_stream()
         self._writer = RecordingWriter(self._rec, dtype=self._dtype, meta=self.meta)
 
@@ -372,14 +267,14 @@ class TelemetryBridge:
     ) -> BridgeResult:
         """Record until the run ends, ``duration_s`` passes, or :attr:`stop_event` is set
         (Ctrl-C also stops it cleanly). ``ready`` is set once subscribed."""
+        # Imported when a bridge runs: every `edcal --help` loads this module (through
+        # `edcal record` / `edcal view`) and needs no Zenoh.
         import zenoh
 
         start = time.monotonic()
         try:
             session = zenoh.open(make_zenoh_config(listen=self.endpoints.listen, connect=self.endpoints.connect))
         except Exception as exc:
-            from user_errors import UserError
-
             raise UserError(
                 f"cannot open a Zenoh session (connect {list(self.endpoints.connect)}, listen "
                 f"{list(self.endpoints.listen)}): {exc}; check the endpoints (--endpoint/--listen)"
@@ -493,117 +388,3 @@ class TelemetryBridge:
         if self._rec is not None:
             self._rec.disconnect()
             self._rec = None
-
-
-# ----------------------------------------------------------------------------- CLI helpers
-def add_attach_arguments(p) -> None:
-    """Options shared by ``edcal record`` and ``edcal view``."""
-    from rt_controller.telemetry.config import DEFAULT_ENDPOINT
-
-    p.add_argument("--robot", default="dualv", help="robot name in the key expressions edcal/<robot>/... (default: dualv)")
-    p.add_argument("--endpoint", action="append", metavar="E",
-                   help=f"Zenoh endpoint of the controller to connect to, repeatable (default: {DEFAULT_ENDPOINT}; "
-                        "e.g. unixsock-stream//tmp/edcal.sock)")
-    p.add_argument("--listen", action="append", metavar="E",
-                   help="listen on this Zenoh endpoint instead (when the controller is configured to connect)")
-    p.add_argument("--duration", type=_positive_seconds, metavar="S",
-                   help="stop after S seconds (default: when the run ends, or Ctrl-C)")
-    p.add_argument("--nice", type=int, default=0, metavar="N",
-                   help="lower this process's priority by N (0-19), to leave CPU time to the loop")
-    p.add_argument("--cpus", metavar="LIST", help="run on these CPUs only, e.g. 1 or 1,2 (default: any)")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
-
-
-def apply_process_placement(args) -> None:
-    """``--nice`` / ``--cpus``: keep the bridge off the control loop's CPU."""
-    from user_errors import UserError
-
-    if not 0 <= args.nice <= 19:
-        raise UserError(f"--nice {args.nice}: use 0..19")
-    if args.cpus:
-        try:
-            cpus = {int(c) for c in args.cpus.split(",")}
-            os.sched_setaffinity(0, cpus)
-        except ValueError:
-            raise UserError(f"--cpus {args.cpus!r}: give CPU numbers separated by commas, e.g. 1 or 1,2") from None
-        except OSError as exc:
-            raise UserError(f"--cpus {args.cpus}: {exc.strerror}; this machine has CPUs "
-                            f"{sorted(os.sched_getaffinity(0))}") from None
-    if args.nice:
-        os.nice(args.nice)
-
-
-def _positive_seconds(text: str) -> float:
-    import argparse
-    import math
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"{text!r}: give a positive number of seconds")
-    return v
-
-
-def endpoints_from_args(args) -> BridgeEndpoints:
-    from rt_controller.telemetry.wire import validate_robot_name
-
-    from user_errors import UserError
-
-    try:
-        validate_robot_name(args.robot)
-    except ValueError as exc:
-        raise UserError(f"--robot: {exc}") from None
-    endpoints = BridgeEndpoints.from_args(args.endpoint, args.listen)
-    apply_process_placement(args)
-    return endpoints
-
-
-def progress_printer(enabled: bool):
-    """A progress callback printing one status line on stderr (rewritten in place on a TTY)."""
-    import sys
-
-    if not enabled:
-        return None
-    tty = sys.stderr.isatty()
-    last = [0.0]
-
-    def show(s: BridgeStatus) -> None:
-        if not tty and s.elapsed_s - last[0] < 5.0:
-            return
-        last[0] = s.elapsed_s
-        who = ""
-        if s.meta:
-            who = " ".join(str(s.meta[k]) for k in ("controller", "scenario") if s.meta.get(k)) + ": "
-        gaps = f", {s.loss.cycles_missing} cycles missing" if s.loss.lost else ""
-        if s.rows == 0:
-            line = f"[{s.elapsed_s:6.1f} s] waiting for telemetry..."
-        else:
-            line = f"[{s.elapsed_s:6.1f} s] {who}{s.rows} cycles, {s.rate_rows_s:.0f}/s{gaps}"
-        print(("\r" + line.ljust(70)) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
-
-    return show
-
-
-def run_with_sigint(bridge: TelemetryBridge, **kwargs) -> BridgeResult:
-    """``bridge.run`` with Ctrl-C mapped to a clean stop (the recording is finished, not cut)."""
-    import signal
-    import sys
-
-    def _stop(_sig, _frm):
-        if bridge.stop_event.is_set():
-            raise KeyboardInterrupt
-        bridge.stop_event.set()
-
-    try:
-        old = signal.signal(signal.SIGINT, _stop)
-    except ValueError:  # not the main thread
-        old = None
-    try:
-        return bridge.run(**kwargs)
-    finally:
-        if old is not None:
-            signal.signal(signal.SIGINT, old)
-        if sys.stderr.isatty():
-            print(file=sys.stderr)

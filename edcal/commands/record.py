@@ -15,15 +15,9 @@ import argparse
 import json
 from pathlib import Path
 
+from tools.bridge_cli import add_attach_arguments, endpoints_from_args, progress_printer, run_with_sigint
+from tools.rerun_bridge import BridgeResult, TelemetryBridge
 from user_errors import UserError
-from tools.rerun_bridge import (
-    BridgeResult,
-    TelemetryBridge,
-    add_attach_arguments,
-    endpoints_from_args,
-    progress_printer,
-    run_with_sigint,
-)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

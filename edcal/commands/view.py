@@ -21,16 +21,11 @@ import sys
 import time
 from pathlib import Path
 
-from user_errors import UserError
 from edcal.commands.record import check_output_path, exit_status, summary_lines
+from tools.bridge_cli import add_attach_arguments, endpoints_from_args, progress_printer, run_with_sigint
 from tools.recording import disable_rerun_analytics, rerun_executable, viewer_environment
-from tools.rerun_bridge import (
-    TelemetryBridge,
-    add_attach_arguments,
-    endpoints_from_args,
-    progress_printer,
-    run_with_sigint,
-)
+from tools.rerun_bridge import TelemetryBridge
+from user_errors import UserError
 
 LOOPBACK = "127.0.0.1"
 
