@@ -48,11 +48,14 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
 
+from rt_controller.telemetry import ring as R  # noqa: E402
 from rt_controller.telemetry.config import make_zenoh_config  # noqa: E402
 from rt_controller.telemetry.publisher import TelemetryPublisher  # noqa: E402
 from rt_controller.telemetry.record import CYCLE_DTYPE, empty_records  # noqa: E402
 from rt_controller.telemetry.wire import encode_batch, telemetry_key  # noqa: E402
+from tools.recording import RecordingWriter, disable_rerun_analytics, open_recording  # noqa: E402
 
 META = {"controller": "edcal", "scenario": "bench", "rate_hz": 10000.0, "theta_lumped": [2.111, 0.016865]}
 PCTS = (50, 90, 99, 99.9)
@@ -182,8 +185,6 @@ def loop_cost(seconds: float, rate: float, tmp: Path) -> dict:
 
 
 def _zenoh_publisher(ep: str, robot: str):
-    import zenoh
-
     s = zenoh.open(make_zenoh_config(listen=[ep], connect=[]))
     p = s.declare_publisher(telemetry_key(robot), congestion_control=zenoh.CongestionControl.BLOCK)
     return s, p
@@ -244,8 +245,6 @@ def _alternative_inline(recs, n, rate, tmp) -> dict:
 
 # ----------------------------------------------------------------------------- bridge
 def writer_throughput(rows: int, block: int, tmp: Path) -> dict:
-    from tools.recording import RecordingWriter, open_recording
-
     recs = empty_records(rows)
     recs["cycle"] = np.arange(rows)
     recs["time"] = recs["cycle"] * 1e-4
@@ -292,8 +291,6 @@ def pipeline_throughput(rows: int, tmp: Path) -> dict:
 
 
 def _matched(pub: TelemetryPublisher) -> bool:
-    from rt_controller.telemetry import ring as R
-
     w = pub._writer  # noqa: SLF001 - benchmark peeks at the ring header
     return w is not None and w.header(R.MATCHED) == 1
 
@@ -334,8 +331,6 @@ def main() -> int:
     cpus = _cpus()
     loop_cpu = cpus[0] if cpus else None
     other = cpus[1] if len(cpus) > 1 else None
-    from tools.recording import disable_rerun_analytics
-
     disable_rerun_analytics()
     competitor = None if args.no_competitor else start_competitor(other)
     report: dict = {"cpus": cpus, "competitor_cpu": None if args.no_competitor else other, "row_bytes": CYCLE_DTYPE.itemsize}

@@ -7,6 +7,10 @@
 - :func:`read_rrd` reads a ``.rrd`` with the SDK's chunk reader (``rerun.chunk.RrdReader``) and
   rebuilds the records array and the run header.
 - :func:`disable_rerun_analytics`: Rerun's usage analytics off before any viewer or SDK use.
+
+``rerun`` (and ``pyarrow``, which comes with it) is imported inside the functions that use
+it: importing it is slow and starts threads of its own, and this module is loaded by every
+``edcal --help`` (through ``edcal report`` and ``edcal view``), which needs neither.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ _analytics_checked = False
 def rerun_executable() -> str | None:
     """Path of the ``rerun`` CLI shipped with rerun-sdk (or on PATH)."""
     try:
-        import rerun_cli
+        import rerun_cli  # the viewer's executable, shipped by rerun-sdk; absent elsewhere
 
         exe = Path(rerun_cli.__file__).parent / "rerun"
         if exe.exists():
@@ -92,7 +96,7 @@ def viewer_environment() -> dict[str, str]:
 
 
 def _time_column(t_s: np.ndarray):
-    import rerun as rr
+    import rerun as rr  # deferred: see the module docstring
 
     # Round to the nearest ns: rerun's own float conversion truncates (0.0003 s -> 299999 ns).
     ns = np.rint(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64)
@@ -102,15 +106,16 @@ def _time_column(t_s: np.ndarray):
 class _Float64Batch:
     """A flat float64 arrow array posing as a ``Scalars:scalars`` component batch.
 
-    ``rr.Scalars.columns`` validates and converts element-wise in Python (about 1.5 ms per
-    1000 rows x 4 here); wrapping the numpy buffer directly is ~10x cheaper and produces the
-    same arrow data (list<float64> per row, the ``Scalars`` archetype's scalars component).
+    ``rr.Scalars.columns`` validates and converts element by element in Python, which costs
+    more than the rest of a block's write; wrapping the numpy buffer directly skips that and
+    produces the same arrow data (list<float64> per row, the ``Scalars`` archetype's scalars
+    component).
     """
 
     __slots__ = ("_array",)
 
     def __init__(self, values: np.ndarray):
-        import pyarrow as pa
+        import pyarrow as pa  # deferred: see the module docstring
 
         self._array = pa.array(values, type=pa.float64())
 
@@ -128,7 +133,7 @@ _OFFSETS: dict[tuple[int, int], np.ndarray] = {}
 def _scalars_descriptor():
     global _DESCRIPTOR
     if _DESCRIPTOR is None:
-        import rerun as rr
+        import rerun as rr  # deferred: see the module docstring
 
         _DESCRIPTOR = rr.Scalars.descriptor_scalars()
     return _DESCRIPTOR
@@ -136,7 +141,7 @@ def _scalars_descriptor():
 
 def _scalars_column(values: np.ndarray):
     """One ``Scalars`` row per leading index of ``values`` (k scalars per row)."""
-    import rerun as rr
+    import rerun as rr  # deferred: see the module docstring
 
     values = np.ascontiguousarray(values, dtype=np.float64)
     n = values.shape[0]
@@ -150,7 +155,7 @@ def _scalars_column(values: np.ndarray):
 
 
 def _text(text: str, media: str = "text"):
-    import rerun as rr
+    import rerun as rr  # deferred: see the module docstring
 
     return rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN if media == "markdown" else rr.MediaType.TEXT)
 
@@ -175,7 +180,7 @@ class RecordingWriter:
     """
 
     def __init__(self, recording, *, dtype: np.dtype = CYCLE_DTYPE, meta: Mapping | None = None):
-        import rerun as rr
+        import rerun as rr  # deferred: see the module docstring
 
         self._rr = rr
         self.rec = recording
@@ -232,7 +237,7 @@ def open_recording(meta: Mapping | None, *, path: str | os.PathLike | None = Non
                    serve: tuple[str, int] | None = None, show_torque_input: bool = True):
     """A new ``RecordingStream`` whose sinks are a file, a viewer (gRPC client) and/or a
     gRPC server bound to ``serve = (ip, port)``. The paper-style blueprint is attached."""
-    import rerun as rr
+    import rerun as rr  # deferred: see the module docstring
 
     disable_rerun_analytics()
     meta = dict(meta or {})
@@ -306,7 +311,7 @@ def read_rrd(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
     path = Path(path)
     if not path.exists():
         raise UserError(f"{path}: no such recording; record one with `edcal record --rrd {path}`")
-    from rerun.chunk import RrdReader
+    from rerun.chunk import RrdReader  # deferred: see the module docstring
 
     try:
         reader = RrdReader(path)

@@ -8,6 +8,10 @@
 
 Errors plotted and tabulated are pose - pose_d, with pose the forward kinematics of the
 measured joint angles (see :mod:`rt_controller.telemetry.metrics`).
+
+matplotlib is imported by the two functions that draw: it is slow to import, and this
+module is loaded by every ``edcal --help`` (through ``edcal report``) and by the tables,
+which need no figure.
 """
 
 from __future__ import annotations
@@ -99,7 +103,7 @@ def markdown_table(rows: Sequence[Mapping], *, scenario: str | None = None) -> s
 
 # ----------------------------------------------------------------------------- figures
 def _figure(nrows: int, title: str, height_per_row: float = 2.2):
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # deferred: see the module docstring
 
     fig = Figure(figsize=(9.0, 0.8 + height_per_row * nrows), layout="constrained")
     axes = fig.subplots(nrows, 1, sharex=True, squeeze=False)[:, 0]
@@ -108,7 +112,7 @@ def _figure(nrows: int, title: str, height_per_row: float = 2.2):
 
 
 def _save(fig, path: Path) -> Path:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # deferred: see the module docstring
 
     FigureCanvasAgg(fig)
     fig.savefig(path, dpi=110)

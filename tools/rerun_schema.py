@@ -13,6 +13,9 @@ control cycle number k):
 - *derived* entities are what the paper plots: Cartesian errors in mm and deg (one row per
   cycle) and the lumped parameter values from the run header as reference lines (two rows
   per written block: its first and last time, enough for a flat line).
+
+``rerun`` is imported inside the two functions that build its objects: importing it is slow
+and starts threads, and the layout itself is needed without it.
 """
 
 from __future__ import annotations
@@ -113,7 +116,7 @@ def record_entities(dtype: np.dtype) -> list[RecordEntity]:
 
 def series_style(path: str, names: tuple[str, ...]):
     """The static ``SeriesLines`` (legend names, colours) of an entity."""
-    import rerun as rr
+    import rerun as rr  # deferred: see the module docstring
 
     if path in LUMPED_ENTITIES:
         return rr.SeriesLines(names=list(names), colors=[_REFERENCE_COLOR], widths=[1.5])
@@ -123,7 +126,7 @@ def series_style(path: str, names: tuple[str, ...]):
 
 def blueprint(*, show_torque_input: bool = True):
     """Views laid out like the paper's figures (Figs. 6-9) plus gains, timing and joints."""
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # deferred: see the module docstring
 
     def ts(origin: str, name: str, contents: str = "$origin/**"):
         return rrb.TimeSeriesView(origin=origin, contents=contents, name=name,

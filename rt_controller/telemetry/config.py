@@ -32,7 +32,7 @@ import logging
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 
 from user_errors import ConfigError
 from rt_controller.telemetry.wire import validate_robot_name
@@ -97,7 +97,10 @@ def zenoh_config_json(*, listen: Sequence[str], connect: Sequence[str]) -> dict[
 
 
 def make_zenoh_config(*, listen: Sequence[str], connect: Sequence[str]):
-    """A ``zenoh.Config`` from :func:`zenoh_config_json` (imports zenoh lazily)."""
+    """A ``zenoh.Config`` from :func:`zenoh_config_json`."""
+    # Imported here, not at the top: the controller process imports this module for
+    # TelemetryConfig but never opens a Zenoh session (its publisher process does), so it
+    # does not load Zenoh at all.
     import zenoh
 
     cfg = zenoh.Config()
@@ -194,14 +197,6 @@ class TelemetryConfig:
                 raise ConfigError(f"{where} {key} must be a string, got {value!r}")
             kwargs[key] = value
         return cls(**kwargs)
-
-    def with_endpoints(self, *, listen: Sequence[str] | None = None, connect: Sequence[str] | None = None) -> "TelemetryConfig":
-        """A copy with endpoints overridden (e.g. from CLI flags)."""
-        return replace(
-            self,
-            listen=tuple(self.listen if listen is None else listen),
-            connect=tuple(self.connect if connect is None else connect),
-        )
 
     def to_dict(self) -> dict:
         d = asdict(self)

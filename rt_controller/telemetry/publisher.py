@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import mmap
 import os
 import secrets
 import subprocess
@@ -30,6 +31,7 @@ import time
 import weakref
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
+from multiprocessing import shared_memory
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -202,8 +204,6 @@ class SharedBlock:
         self._shm = None
         self._path: str | None = None
         if os.path.isdir("/dev/shm"):
-            import mmap
-
             path = f"/dev/shm/{name}"
             fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
             try:
@@ -218,16 +218,14 @@ class SharedBlock:
             self.buf = memoryview(self._mmap)
             self._prefault(size)
         else:  # pragma: no cover - non-Linux
-            from multiprocessing import shared_memory
-
             self._shm = shared_memory.SharedMemory(create=True, size=size, name=name)
             self.name = self._shm.name
             self._mmap = None
             self.buf = self._shm.buf
 
     def _prefault(self, size: int) -> None:
-        """Touch every page now: a first write to a fresh shared page is a page fault
-        (~1-30 us here), which would otherwise hit the loop every ~10 rows of the first lap."""
+        """Touch every page now: a first write to a fresh shared page is a page fault,
+        which would otherwise land in the loop every few rows of the ring's first lap."""
         chunk = bytes(1 << 20)
         for off in range(0, size, len(chunk)):
             n = min(len(chunk), size - off)

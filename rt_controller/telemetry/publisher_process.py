@@ -14,6 +14,7 @@ counts drops); a put that fails is counted and logged once.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import mmap
@@ -21,6 +22,7 @@ import os
 import signal
 import sys
 import time
+from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 
@@ -49,8 +51,6 @@ def _on_term(_signum, _frame) -> None:
 def _die_with_parent() -> None:
     """Ask the kernel for SIGTERM when the controller dies (Linux prctl PR_SET_PDEATHSIG)."""
     try:
-        import ctypes
-
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
     except (OSError, AttributeError):
@@ -67,8 +67,6 @@ def _attach(name: str):
             return mmap.mmap(fd, os.fstat(fd).st_size)
         finally:
             os.close(fd)
-    from multiprocessing import resource_tracker, shared_memory
-
     shm = shared_memory.SharedMemory(name=name)
     resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001 - see docstring
     return shm.buf
@@ -167,6 +165,8 @@ class _Publisher:
 
     # -- zenoh -------------------------------------------------------------------------
     def open(self) -> None:
+        # Imported here so that a missing or broken zenoh fails like any other open: main()
+        # reports it through the ring's status, which the controller reads.
         import zenoh
 
         robot = self.meta["robot"]

@@ -35,8 +35,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
+import secrets
 import struct
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -239,10 +242,6 @@ def make_run_meta(
     description name). Any further JSON-able keys are kept. This function adds ``format``,
     ``version``, ``robot``, ``run_id``, ``schema`` and ``started_unix_ns``.
     """
-    import math
-    import secrets
-    import time
-
     meta = dict(user_meta or {})
     reserved = {"format", "version", "schema", "state"} & set(meta)
     if reserved:
