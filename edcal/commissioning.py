@@ -66,7 +66,8 @@ def run_torque_off(
     wall = time.perf_counter() - t0
     loop = life.loop
     stats = loop.stats.summary(rate_hz, wall)
-    last = records[(loop.due - 1) % records.shape[0]] if loop.due else None
+    # the last cycle that ran (skipped deadlines at the end wrote no row)
+    last = records[loop.last_row] if loop.last_row is not None else None
     return {
         "mode": "torque-off",
         "interface": connection.interface,

@@ -243,6 +243,7 @@ class ControlLoop:
         self.step = CycleStep(hw, self.limits, clock_ns, self.stats)
         self.stop_request: str | None = None
         self.due = 0  # deadlines so far, over every call of run()
+        self.last_row: int | None = None  # the telemetry row of the last cycle that ran
         self._last_sync = 0
 
     @property
@@ -291,6 +292,7 @@ class ControlLoop:
                     latency = step.t_commanded - t_sync
                     slot = stats.add(per, compute, step.t_feedback - t_sync, latency)
                     stamp_timing(records, ri, due, due * dt, per / 1e3, compute / 1e3, latency / 1e3)
+                    self.last_row = ri
                     if self.on_cycle is not None:
                         self.on_cycle(due, ri)
                     due += 1

@@ -23,10 +23,10 @@ from pathlib import Path
 
 from rich.table import Table
 
-from edcal.bus_run import run_over_bus
+from edcal.bus_run import BusConnection, RealtimeHost, run_over_bus
 from edcal.children import Child, edcal_argv
 from edcal.commands._common import console, positive_float
-from edcal.runs import write_json
+from edcal.runs import RunRequest, write_json
 from host.stall_probe import floor_from_gaps, probe_cpus, union_of_gaps
 from rt_controller.lifecycle import LifecycleOptions
 
@@ -55,7 +55,8 @@ def _closed_loop(controller: str, duration: float, lockstep: bool, emu_cpu, ctl_
         argv += ["--cpu", str(emu_cpu)]
     emu = Child("emulator", argv, stdout=open(work / f"emu-{channel}.log", "w"), stderr=open(work / f"emu-{channel}.err", "w"))
     try:
-        return run_over_bus("uvcan", channel, controller, "nominal", duration, lockstep=lockstep, cpu=ctl_cpu, sync_watchdog_ms=100.0, options=LifecycleOptions(max_missing_feedback=1000))
+        return run_over_bus(RunRequest(controller, "nominal", duration), BusConnection("uvcan", channel, sync_watchdog_ms=100.0), lockstep=lockstep,
+                            options=LifecycleOptions(max_missing_feedback=1000), host=RealtimeHost(cpu=ctl_cpu))
     finally:
         emu.stop()
 
