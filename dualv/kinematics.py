@@ -272,26 +272,6 @@ def forward_kinematics(geo, q_measured, pose_guess, pose_out, tol, max_iter, wor
     return -3
 
 
-@njit(cache=True)
-def forward_kinematics_batch(geo, q_measured, pose_guess, pose_out, tol, max_iter):
-    """FK for every row of ``q_measured`` (N x 4), warm-started from ``pose_guess`` (N x 3).
-
-    Returns the number of rows that did not converge (0 on success).
-    """
-    work_q = np.empty(4)
-    work_jm = np.empty((4, 3))
-    work_dx = np.empty(3)
-    work_res = np.empty(4)
-    failures = 0
-    for n in range(q_measured.shape[0]):
-        it = forward_kinematics(
-            geo, q_measured[n], pose_guess[n], pose_out[n], tol, max_iter, work_q, work_jm, work_dx, work_res
-        )
-        if it < 0:
-            failures += 1
-    return failures
-
-
 def condition_number(jm: np.ndarray, half_platform: float) -> np.ndarray:
     """cond(Jm diag(1, 1, 1/(l_p/2))) for one (4 x 3) or a stack (N x 4 x 3) of Jacobians.
 

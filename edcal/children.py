@@ -5,12 +5,10 @@ so nothing is left running even if the parent is killed."""
 from __future__ import annotations
 
 import ctypes
-import os
 import signal
 import socket
 import subprocess
 import sys
-import time
 
 PR_SET_PDEATHSIG = 1
 
@@ -78,13 +76,3 @@ def stop_all(children: list[Child], grace_s: float = 5.0) -> dict[str, int]:
         out[c.name] = c.stop(grace_s)
     return out
 
-
-def wait_for_file(path: str, timeout_s: float, alive=lambda: True) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if os.path.exists(path):
-            return True
-        if not alive():
-            return False
-        time.sleep(0.05)
-    return False

@@ -69,18 +69,6 @@ class ControllerConfig:
     def adaptive(self) -> bool:
         return self.kind in ("dcal", "edcal")
 
-    def kp_lower_bound(self) -> float:
-        """Kpm of eq. 14 (EDCAL) or the constant Kp."""
-        if self.kind == "edcal":
-            return self.kp0 * self.delta_p ** (self.alpha_p - 1.0)
-        return self.kp
-
-    def kv_lower_bound(self) -> float:
-        """Kvm of eq. 15 (EDCAL) or the constant Kv."""
-        if self.kind == "edcal":
-            return self.kv0 * self.delta_v ** (self.alpha_v - 1.0)
-        return self.kv
-
     def summary(self) -> dict[str, Any]:
         d: dict[str, Any] = {"controller": self.kind, "rate_hz": self.rate_hz, "lambda": self.lam, "projection": self.projection}
         if self.kind == "edcal":

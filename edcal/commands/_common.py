@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 from rich.console import Console
 
@@ -34,16 +33,6 @@ def positive_float(text: str) -> float:
 def console(stderr: bool = False) -> Console:
     """A console for human output. Markup is off: units like "[rad]" must print as written."""
     return Console(stderr=stderr, highlight=False, markup=False)
-
-
-def emit_json(path: str | None, data) -> None:
-    from edcal.runs import write_json
-
-    write_json(path, data)
-
-
-def err(msg: str) -> None:
-    print(msg, file=sys.stderr)
 
 
 def dumps(data) -> str:
