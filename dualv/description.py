@@ -21,8 +21,9 @@ from typing import Any
 import numpy as np
 
 from dualv import kinematics as kin
+from dualv.tomlconfig import check, format_problems, get_table, kind_text, load_toml, suggest, unit_text, unwrap
+from dualv.workspace import check_pose
 from user_errors import ConfigError, KinematicsError
-from dualv.tomlconfig import check, format_problems, get_table, kind_text, suggest, unit_text, unwrap, load_toml
 
 DEFAULT_DESCRIPTION = "dualv_default.toml"
 
@@ -332,8 +333,6 @@ def description_from_dict(data: dict[str, Any], origin: str = "<dict>") -> Robot
     )
 
     # The home pose must be reachable and well away from any singularity.
-    from dualv.workspace import check_pose  # local: workspace imports this module
-
     try:
         check_pose(desc, desc.home_pose, what="geometry.home_pose")
     except KinematicsError as exc:

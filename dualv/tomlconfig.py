@@ -11,10 +11,15 @@ from __future__ import annotations
 
 import difflib
 import math
+import tomllib
+from pathlib import Path
 from typing import Any
+
+from user_errors import ConfigError
 
 #: Where a value comes from.
 SOURCES = ("paper", "assumed", "derived", "tuned", "user")
+
 
 def get_table(data: dict[str, Any], dotted: str):
     node: Any = data
@@ -131,11 +136,6 @@ def format_problems(what: str, problems: list[str]) -> str:
 
 def load_toml(path, what: str, hint: str) -> dict[str, Any]:
     """Parse a TOML file, with errors that name the file and say what to do (``hint``)."""
-    import tomllib
-    from pathlib import Path
-
-    from user_errors import ConfigError
-
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{what} {p}: no such file ({hint})")

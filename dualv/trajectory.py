@@ -22,8 +22,8 @@ import numpy as np
 from numba import njit
 
 from dualv import kinematics as kin
+from dualv.workspace import check_trajectory_samples, format_pose
 from user_errors import KinematicsError
-from dualv.workspace import check_trajectory_samples
 
 #: Table 2 of the paper: (x [mm], y [mm], alpha [deg]) via points, 0.25 s per segment,
 #: starting from X0 = (0, 0, 0).
@@ -229,8 +229,6 @@ def build_trajectory(
 
 
 def _check_drive_limits(desc, t, pose, q_dot, q_ddot, what):
-    from dualv.workspace import format_pose
-
     speed = np.max(np.abs(q_dot), axis=1)
     bad = np.flatnonzero(speed > desc.max_speed)
     if bad.size:

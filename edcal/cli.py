@@ -3,13 +3,14 @@
 Every sub-command lives in its own module under :mod:`edcal.commands` and exposes
 ``register(subparsers)``, which adds its parser and sets ``func`` (a callable taking the
 parsed ``argparse.Namespace`` and returning an exit code). Modules are discovered, so a
-new command needs no edit here.
+new command needs no edit here; the command ``bus-budget`` lives in ``bus_budget.py``.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 
@@ -17,7 +18,14 @@ from edcal import commands as _commands_pkg
 from user_errors import UserError
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_modules() -> dict[str, str]:
+    """Command name -> module name of every sub-command, found without importing them."""
+    names = sorted(m.name for m in pkgutil.iter_modules(_commands_pkg.__path__) if not m.name.startswith("_"))
+    return {name.replace("_", "-"): name for name in names}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every sub-command, or only of ``command`` when that names one."""
     parser = argparse.ArgumentParser(
         prog="edcal",
         description=(
@@ -27,10 +35,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for info in sorted(pkgutil.iter_modules(_commands_pkg.__path__), key=lambda m: m.name):
-        if info.name.startswith("_"):
-            continue
-        module = importlib.import_module(f"{_commands_pkg.__name__}.{info.name}")
+    modules = command_modules()
+    # Import only the module of the command given: each module brings its own dependencies
+    # (numba kernels, python-can and canopen, rerun), and a command, often a child process
+    # of another one, starts faster without the others'. The overview (--help), no command
+    # or an unknown one need every module, to list them all.
+    chosen = [modules[command]] if command in modules else modules.values()
+    for name in chosen:
+        module = importlib.import_module(f"{_commands_pkg.__name__}.{name}")
         register = getattr(module, "register", None)
         if register is not None:
             register(sub)
@@ -38,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
@@ -50,8 +63,6 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         # The reader of our output went away (e.g. `edcal ... --json - | head`): not an error.
-        import os
-
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0

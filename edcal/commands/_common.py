@@ -7,6 +7,8 @@ import json
 
 from rich.console import Console
 
+from edcal.runs import _jsonable
+
 
 def add_robot_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", metavar="PATH", help="robot description TOML (default: the shipped Dual-V description)")
@@ -36,6 +38,4 @@ def console(stderr: bool = False) -> Console:
 
 
 def dumps(data) -> str:
-    from edcal.runs import _jsonable
-
     return json.dumps(data, indent=2, default=_jsonable)

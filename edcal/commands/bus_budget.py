@@ -17,6 +17,10 @@ import sys
 from dataclasses import replace
 from typing import Any
 
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
 from drivers.bus_budget import (
     DEFAULT_NODE_IDS,
     RPDO1_LEN,
@@ -292,9 +296,6 @@ def _layout_label(config: CycleConfig) -> str:
 
 
 def print_budget(config: CycleConfig, budget: CycleBudget, console) -> None:
-    from rich.markup import escape
-    from rich.table import Table
-
     period_us = 1e6 / budget.rate_hz
     stuff = "worst-case" if config.stuffing else "no"
     console.print(
@@ -369,9 +370,6 @@ def compare_dict(base: CycleConfig, rows: list[tuple[str, CycleConfig, CycleBudg
 
 
 def print_compare(base: CycleConfig, rows, console) -> None:
-    from rich.markup import escape
-    from rich.table import Table
-
     table = Table(title=f"one CiA 402 cycle for {len(base.node_ids)} drives at {base.rate_hz:g} Hz "
                         f"({'worst-case' if base.stuffing else 'no'} bit stuffing)", title_justify="left")
     for col, just in (("layout", "left"), ("buses", "right"), ("cycle [us]", "right"),
@@ -391,8 +389,6 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(compare_dict(config, rows), indent=2))
         else:
-            from rich.console import Console
-
             print_compare(config, rows, Console())
         return 0
     budget = plan_cycle(config)
@@ -400,7 +396,5 @@ def run(args: argparse.Namespace) -> int:
         json.dump(budget_dict(config, budget), sys.stdout, indent=2)
         sys.stdout.write("\n")
     else:
-        from rich.console import Console
-
         print_budget(config, budget, Console())
     return 0 if budget.fits else 1

@@ -7,6 +7,11 @@ import json
 import sys
 from pathlib import Path
 
+from rich.console import Console
+from rich.table import Table
+
+from drivers.cia402.master import Cia402Master, open_bus
+from drivers.cia402.scan import scan_nodes
 from user_errors import UserError
 
 
@@ -44,9 +49,6 @@ def _node_ids(text: str) -> list[int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.cia402.master import Cia402Master, open_bus
-    from drivers.cia402.scan import scan_nodes
-
     ids = _node_ids(args.nodes)
     if args.timeout <= 0 or args.sdo_timeout <= 0:
         raise UserError("--timeout and --sdo-timeout must be > 0 seconds")
@@ -80,9 +82,6 @@ def _hex(v, width=8) -> str:
 
 
 def _print_table(scans) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     console = Console()
     table = Table(title="CANopen nodes")
     for col in ("node", "heard", "NMT", "device type", "CiA 402 state", "mode", "matches"):
