@@ -146,7 +146,7 @@ def inverse_jacobian(geo, pose, q, jm_out):
 
 @njit(cache=True)
 def inverse_jacobian_dot(geo, pose, pose_dot, q, q_dot, jm_dot_out):
-    """Time derivative of Jm along the motion (4 x 3) into ``jm_dot_out``.
+    """Time derivative of Jm along the motion (4 x 3, for q_ddot of eq. 47) into ``jm_dot_out``.
 
     ``q = IK(pose)``, ``q_dot = Jm pose_dot``. From Jm_i = n_i / h_i with
     n_i = c_i^T G_i: Jm_dot_i = n_dot_i / h_i - n_i h_dot_i / h_i^2, where
@@ -237,7 +237,8 @@ def _wrap_pi(a):
 
 @njit(cache=True)
 def forward_kinematics(geo, q_measured, pose_guess, pose_out, tol, max_iter, work_q, work_jm, work_dx, work_res):
-    """Forward kinematics from the four measured joints (over-determined, least squares).
+    """Forward kinematics from the four measured joints (over-determined, least squares): the
+    measured pose X_hat of the criteria (eq. 53-54).
 
     Gauss-Newton on the joint-space residual: X <- X + Jm^+ (q_measured - IK(X)), which
     minimises sum_i (q_i - IK_i(X))^2 and converges quadratically when the four angles are

@@ -72,8 +72,8 @@ def quintic(tau: np.ndarray):
 
 
 def cartesian_samples(segments: list[Segment], t: np.ndarray):
-    """X_d, X_d_dot, X_d_ddot (N x 3 each) of the segment sequence at times ``t`` (s, from 0,
-    within the total duration; the last sample may sit exactly at the end)."""
+    """X_d, X_d_dot, X_d_ddot (eq. 41-43, N x 3 each) of the segment sequence at times ``t``
+    (s, from 0, within the total duration; the last sample may sit exactly at the end)."""
     ends = np.cumsum([s.duration for s in segments])
     starts = ends - np.array([s.duration for s in segments])
     # Robust segment lookup at via points: a time within 1e-12 s of a boundary belongs to the later segment.

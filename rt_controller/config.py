@@ -1,7 +1,7 @@
 """Controller configuration: a TOML file validated once at start-up.
 
 The shipped defaults (``rt_controller/data/controller_default.toml``) hold the paper's gains
-(section 5.3) and this project's choice of lambda and sigma. Validation refuses what breaks the
+(section 5.3) and this project's choice of lambda, sigma and K (docs/tuning.md). Validation refuses what breaks the
 stability conditions or makes no sense, with a message that says why:
 
 - alpha_p <= 1 or alpha_v <= 1: Theorem 1 needs alpha_p > 1 and alpha_v > 1 (the bounds of

@@ -9,6 +9,8 @@ One row per trajectory sample, contiguous so the 10 kHz step reads one cache-fri
 - R = Jm Jm^+ on the desired pose (eq. 37): the projection depends on the pose only, and
   the desired pose is known in advance, so it is precomputed as the rest;
 - Gamma_c,d: a friction feed-forward on q_d_dot (zero unless the configuration sets it).
+
+Why these and not others: docs/control-law.md, section 7.
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ def _fill(jm, pose, pose_ddot, q, q_dot, q_ddot, m_ta, comp_c, comp_v, comp_s, o
 
 
 def build_desired_terms(desc, config, trajectory) -> np.ndarray:
-    """The (rows x D_SIZE) table of desired-trajectory terms for ``trajectory``."""
+    """The (rows x D_SIZE) table of desired-trajectory terms for ``trajectory``: the
+    feed-forward M_TA q_d_ddot + Gamma_c,d (eq. 51), Yu (eq. 49) and R (eq. 37) of each row."""
     rows = trajectory.q.shape[0]
     out = np.empty((rows, D_SIZE))
     _fill(

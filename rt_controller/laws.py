@@ -14,6 +14,9 @@ Per cycle, with the desired-trajectory terms of the row (:mod:`rt_controller.des
 The torque uses the estimate of the start of the cycle; the estimate is then integrated with
 this cycle's r. A command larger than the torque limit is scaled down as a whole vector, so
 the saturated command stays in the range of Jm (no internal forces reappear).
+
+The laws as implemented, and how the code reads the paper where its text is ambiguous (r_i in
+eq. 13b): docs/control-law.md.
 """
 
 from __future__ import annotations
@@ -101,7 +104,9 @@ def nonlinear_gain(k0, alpha, delta, floor, x):
 
 @njit(cache=True)
 def control_step(cp, desired, k, q, q_dot, theta_hat, torque_out, records, ri):
-    """Control cycle ``k``: the torque for the feedback (q, q_dot) sampled at SYNC k.
+    """Control cycle ``k``: the torque for the feedback (q, q_dot) sampled at SYNC k:
+    e, r (eq. 5-6), the gains (constant, or eq. 13), Gamma_input (eq. 51), Gamma* = R Gamma_input
+    (eq. 38), then one Euler step of theta_hat_dot = K Yu^T r (eq. 52).
 
     The desired row is ``k % len(desired)`` (one tabulated period of a repeated trajectory).
 

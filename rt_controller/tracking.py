@@ -6,7 +6,9 @@ and the running sums of the paper's criteria (eq. 53-54) and of the torques.
 
 with X_hat = FK(q measured), as the paper did (its robot had no external pose sensor). FK is
 warm-started from the desired pose of the same cycle, so its result depends on this cycle only
-(and a lock-step run over the bus reproduces an in-process run exactly).
+(and a lock-step run over the bus reproduces an in-process run exactly). The printed eq. 53-54
+put 1/N outside the root; the paper's magnitudes are plain RMS values (docs/control-law.md,
+section 10).
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ def new_work() -> np.ndarray:
 
 @njit(cache=True)
 def post_step(geo, records, ri, metrics, work):
-    """FK of ``records[ri].q`` into ``records[ri].pose``; accumulate the criteria.
+    """FK of ``records[ri].q`` into ``records[ri].pose``; accumulate the sums of eq. 53-54.
 
     Returns the number of FK iterations (negative: FK failed, the pose is the desired one's
     guess and the failure is counted)."""
@@ -72,7 +74,8 @@ def post_step(geo, records, ri, metrics, work):
 
 
 def summarize(metrics: np.ndarray) -> dict:
-    """The criteria from the running sums: RMSE_xy [m], RMSE_alpha [deg], torque RMS [N m]."""
+    """The criteria from the running sums: RMSE_xy [m] (eq. 53), RMSE_alpha [deg] (eq. 54),
+    torque RMS [N m]."""
     n = max(metrics[M_CYCLES], 1.0)
     return {
         "rmse_xy_m": math.sqrt(metrics[M_SUM_SQ_XY] / n),

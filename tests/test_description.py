@@ -1,5 +1,5 @@
-"""The robot description: defaults as DESIGN section 3 gives them, and refusals that name the
-field and the problem."""
+"""The robot description: the defaults docs/robot.md gives, and refusals that name the field
+and the problem."""
 
 import copy
 import subprocess
@@ -28,10 +28,10 @@ def edited(**changes):
     return data
 
 
-def test_default_description_holds_the_design_values():
+def test_default_description_holds_the_documented_values():
     d = load_description()
     assert d.counts_per_rev == 1_280_000
-    assert d.lumped_m_ta() == pytest.approx(0.09833, abs=1e-5)  # DESIGN rounds 0.098324
+    assert d.lumped_m_ta() == pytest.approx(0.098324, abs=1e-6)
     assert d.lumped_theta("nominal") == pytest.approx([2.111, 0.016865], abs=5e-7)
     assert d.lumped_theta("payload") == pytest.approx([6.111, 0.041865], abs=5e-7)
     assert d.counter_radius == pytest.approx((1.169 * 0.14 + 0.606 * 0.14) / 7.983, abs=1e-5)

@@ -35,7 +35,8 @@ def workspace_poses(n=60, seed=1):
     return lo + (hi - lo) * rng.random((n, 3))
 
 
-def test_home_joint_angles_match_the_design():
+def test_home_joint_angles_are_the_documented_ones():
+    # docs/robot.md, geometry
     q = ik(DESC.home_pose)
     np.testing.assert_allclose(np.degrees(q), [-112.78, 112.78, -67.22, 67.22], atol=0.005)
 
@@ -124,7 +125,8 @@ def test_forward_kinematics_says_when_it_does_not_converge():
     assert it == -1
 
 
-def test_conditioning_over_the_table2_workspace_is_as_designed():
+def test_conditioning_over_the_table2_workspace_is_as_documented():
+    # docs/robot.md: cond <= 2.75 over x +/- 40 mm, y +/- 100 mm, alpha +/- 10 deg
     worst = 0.0
     for x in np.linspace(-0.04, 0.04, 9):
         for y in np.linspace(-0.1, 0.1, 11):
