@@ -146,7 +146,7 @@ def inverse_jacobian(geo, pose, q, jm_out):
 
 @njit(cache=True)
 def inverse_jacobian_dot(geo, pose, pose_dot, q, q_dot, jm_dot_out):
-    """Time derivative of Jm along the motion (4 x 3) into ``jm_dot_out``.
+    """Time derivative of Jm along the motion (4 x 3, for q_ddot of eq. 47) into ``jm_dot_out``.
 
     ``q = IK(pose)``, ``q_dot = Jm pose_dot``. From Jm_i = n_i / h_i with
     n_i = c_i^T G_i: Jm_dot_i = n_dot_i / h_i - n_i h_dot_i / h_i^2, where
@@ -237,7 +237,8 @@ def _wrap_pi(a):
 
 @njit(cache=True)
 def forward_kinematics(geo, q_measured, pose_guess, pose_out, tol, max_iter, work_q, work_jm, work_dx, work_res):
-    """Forward kinematics from the four measured joints (over-determined, least squares).
+    """Forward kinematics from the four measured joints (over-determined, least squares): the
+    measured pose X_hat of the criteria (eq. 53-54).
 
     Gauss-Newton on the joint-space residual: X <- X + Jm^+ (q_measured - IK(X)), which
     minimises sum_i (q_i - IK_i(X))^2 and converges quadratically when the four angles are
@@ -270,26 +271,6 @@ def forward_kinematics(geo, q_measured, pose_guess, pose_out, tol, max_iter, wor
         if step <= tol:
             return it
     return -3
-
-
-@njit(cache=True)
-def forward_kinematics_batch(geo, q_measured, pose_guess, pose_out, tol, max_iter):
-    """FK for every row of ``q_measured`` (N x 4), warm-started from ``pose_guess`` (N x 3).
-
-    Returns the number of rows that did not converge (0 on success).
-    """
-    work_q = np.empty(4)
-    work_jm = np.empty((4, 3))
-    work_dx = np.empty(3)
-    work_res = np.empty(4)
-    failures = 0
-    for n in range(q_measured.shape[0]):
-        it = forward_kinematics(
-            geo, q_measured[n], pose_guess[n], pose_out[n], tol, max_iter, work_q, work_jm, work_dx, work_res
-        )
-        if it < 0:
-            failures += 1
-    return failures
 
 
 def condition_number(jm: np.ndarray, half_platform: float) -> np.ndarray:

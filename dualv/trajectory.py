@@ -22,8 +22,8 @@ import numpy as np
 from numba import njit
 
 from dualv import kinematics as kin
+from dualv.workspace import check_trajectory_samples, format_pose
 from user_errors import KinematicsError
-from dualv.workspace import check_trajectory_samples
 
 #: Table 2 of the paper: (x [mm], y [mm], alpha [deg]) via points, 0.25 s per segment,
 #: starting from X0 = (0, 0, 0).
@@ -72,8 +72,8 @@ def quintic(tau: np.ndarray):
 
 
 def cartesian_samples(segments: list[Segment], t: np.ndarray):
-    """X_d, X_d_dot, X_d_ddot (N x 3 each) of the segment sequence at times ``t`` (s, from 0,
-    within the total duration; the last sample may sit exactly at the end)."""
+    """X_d, X_d_dot, X_d_ddot (eq. 41-43, N x 3 each) of the segment sequence at times ``t``
+    (s, from 0, within the total duration; the last sample may sit exactly at the end)."""
     ends = np.cumsum([s.duration for s in segments])
     starts = ends - np.array([s.duration for s in segments])
     # Robust segment lookup at via points: a time within 1e-12 s of a boundary belongs to the later segment.
@@ -229,8 +229,6 @@ def build_trajectory(
 
 
 def _check_drive_limits(desc, t, pose, q_dot, q_ddot, what):
-    from dualv.workspace import format_pose
-
     speed = np.max(np.abs(q_dot), axis=1)
     bad = np.flatnonzero(speed > desc.max_speed)
     if bad.size:

@@ -1,7 +1,7 @@
 """Controller configuration: a TOML file validated once at start-up.
 
 The shipped defaults (``rt_controller/data/controller_default.toml``) hold the paper's gains
-(section 5.3) and this project's choice of lambda and sigma. Validation refuses what breaks the
+(section 5.3) and this project's choice of lambda, sigma and K (docs/tuning.md). Validation refuses what breaks the
 stability conditions or makes no sense, with a message that says why:
 
 - alpha_p <= 1 or alpha_v <= 1: Theorem 1 needs alpha_p > 1 and alpha_v > 1 (the bounds of
@@ -68,18 +68,6 @@ class ControllerConfig:
     @property
     def adaptive(self) -> bool:
         return self.kind in ("dcal", "edcal")
-
-    def kp_lower_bound(self) -> float:
-        """Kpm of eq. 14 (EDCAL) or the constant Kp."""
-        if self.kind == "edcal":
-            return self.kp0 * self.delta_p ** (self.alpha_p - 1.0)
-        return self.kp
-
-    def kv_lower_bound(self) -> float:
-        """Kvm of eq. 15 (EDCAL) or the constant Kv."""
-        if self.kind == "edcal":
-            return self.kv0 * self.delta_v ** (self.alpha_v - 1.0)
-        return self.kv
 
     def summary(self) -> dict[str, Any]:
         d: dict[str, Any] = {"controller": self.kind, "rate_hz": self.rate_hz, "lambda": self.lam, "projection": self.projection}

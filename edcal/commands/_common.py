@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 from rich.console import Console
+
+from edcal.runs import _jsonable
 
 
 def add_robot_argument(p: argparse.ArgumentParser) -> None:
@@ -36,17 +37,5 @@ def console(stderr: bool = False) -> Console:
     return Console(stderr=stderr, highlight=False, markup=False)
 
 
-def emit_json(path: str | None, data) -> None:
-    from edcal.runs import write_json
-
-    write_json(path, data)
-
-
-def err(msg: str) -> None:
-    print(msg, file=sys.stderr)
-
-
 def dumps(data) -> str:
-    from edcal.runs import _jsonable
-
     return json.dumps(data, indent=2, default=_jsonable)
