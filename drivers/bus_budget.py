@@ -1,7 +1,7 @@
 """Worst-case CAN bus time of one control cycle, and whether a control rate fits.
 
-A SYNC-driven CiA 402 cycle (DESIGN section 4) puts on each bus, once per period:
-one SYNC (0 bytes, 0x080), one TPDO2 per drive (position i32 + velocity i32, 8 bytes,
+A SYNC-driven CiA 402 cycle (``docs/bus-protocol.md``, section 3) puts on each bus, once
+per period: one SYNC (0 bytes, 0x080), one TPDO2 per drive (position i32 + velocity i32, 8 bytes,
 0x280 + id) and one RPDO1 per drive (controlword u16 + torque i32, 6 bytes, 0x200 + id).
 A bus is a physical segment with its own controller (a SocketCAN channel); several buses
 run in parallel, each with its own SYNC and its share of the drives.
@@ -59,7 +59,7 @@ __all__ = [
     "split_nodes",
 ]
 
-# CiA 301 / CiA 402 predefined connection set (DESIGN section 4).
+# CiA 301 / CiA 402 predefined connection set (docs/bus-protocol.md, section 1).
 COB_SYNC = 0x080
 COB_TPDO1 = 0x180
 COB_RPDO1 = 0x200

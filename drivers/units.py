@@ -5,7 +5,7 @@ simulation, so a lock-step run over CAN and an in-process run quantize identical
 numba kernels (callable from Python and from other kernels) so every path runs the same
 machine code.
 
-Conventions (DESIGN, bus protocol), per joint with ``direction`` in {-1, +1}:
+Conventions (``docs/bus-protocol.md``, sections 1 and 2), per joint with ``direction`` in {-1, +1}:
 
 - position actual 0x6064, i32 counts:  counts = offset + direction * floor(q * cpr / 2 pi)
   (an incremental count floors);  q = direction * (counts - offset) * 2 pi / cpr
@@ -45,15 +45,6 @@ def rad_to_counts(q, counts_per_rev, offset, direction):
 
 
 @njit(cache=True)
-def saturate_i32(v):
-    if v > I32_MAX:
-        return I32_MAX
-    if v < I32_MIN:
-        return I32_MIN
-    return v
-
-
-@njit(cache=True)
 def nm_to_micro_nm(torque_nm):
     """Wire value [micro N m] of a torque [N m]: rounded to nearest (ties to even), i32-saturated, NaN -> 0."""
     v = torque_nm * 1e6
@@ -87,9 +78,3 @@ def joint_torque_to_wire(torque_nm, directions, out_unm):
     for i in range(torque_nm.shape[0]):
         out_unm[i] = nm_to_micro_nm(directions[i] * torque_nm[i])
 
-
-@njit(cache=True)
-def wire_to_joint_torque(torque_unm, directions, out_nm):
-    """Joint torques [N m] of drive-axis wire torques [micro N m]."""
-    for i in range(torque_unm.shape[0]):
-        out_nm[i] = directions[i] * micro_nm_to_nm(torque_unm[i])

@@ -71,7 +71,7 @@ def test_discovery_configuration_enable_cycles_disable(rig):
     assert sorted(found) == [1, 2, 3, 4] and all(f.heard == "boot-up" for f in found.values())
     assert all(decode_state(int(s)) is State.OPERATION_ENABLED for s in m.statusword)
     assert m.nmt_state == [NmtState.OPERATIONAL] * 4
-    # An independent copy of the plant, fed the same torques one SYNC later (DESIGN 4).
+    # An independent copy of the plant, fed the same torques one SYNC later (docs/bus-protocol.md, section 3).
     shadow = BenchPlant()
     shadow.q[:], shadow.qd[:], shadow.torque[:] = rig.plant.q, rig.plant.qd, rig.plant.torque
     previous = np.zeros(4, np.int64)

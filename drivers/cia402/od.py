@@ -13,9 +13,12 @@ from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
 
-from drivers.cia402.abort import AbortCode
+import canopen
+from canopen import objectdictionary as cod
+
+from drivers.cia402.abort import AbortCode, abort_meaning
 
 # CiA 301 basic data types (table 44).
 BOOLEAN = 0x01
@@ -65,8 +68,6 @@ class ObjectAccessError(Exception):
     """An access the object dictionary refuses; ``code`` is the CiA 301 abort code."""
 
     def __init__(self, code: int, index: int, subindex: int, detail: str = ""):
-        from drivers.cia402.abort import abort_meaning
-
         self.code = int(code)
         self.index = index
         self.subindex = subindex
@@ -219,12 +220,14 @@ class DriveDictionary:
     def mapping_value(self, index: int, subindex: int = 0) -> int:
         return self.entry(index, subindex).mapping_value()
 
+    def pdo_codec(self, mapping: Iterable[tuple[int, int]]) -> struct.Struct:
+        """The frame layout of a PDO that maps these objects, in order (little endian,
+        each object with its EDS data type)."""
+        return struct.Struct("<" + "".join(FIXED_FORMATS[self.entry(*key).data_type][1:] for key in mapping))
+
 
 @lru_cache(maxsize=64)
 def _load(path: str, node_id: int | None) -> DriveDictionary:
-    import canopen
-    from canopen import objectdictionary as cod
-
     od = canopen.import_od(path, node_id)
     entries: dict[tuple[int, int], ObjectEntry] = {}
 

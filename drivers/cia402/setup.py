@@ -1,4 +1,5 @@
-"""What the master configures on each drive, as data (DESIGN section 4, default mapping).
+"""What the master configures on each drive, as data (the default mapping of
+``docs/bus-protocol.md``, sections 1 and 2).
 
 :class:`DriveSetup` lists the PDOs and parameters the driver writes at configuration and
 checks in ``edcal scan``. The cyclic path of the master derives its frame layouts from
@@ -11,19 +12,21 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from drivers.cia402 import cob
+from drivers.cia402.objects import (
+    CONTROLWORD,
+    CYCLE_PERIOD_US,
+    DEVICE_TYPE,
+    HEARTBEAT_MS,
+    MODE,
+    MODE_DISPLAY,
+    POSITION_ACTUAL,
+    PROTECTION,
+    STATUSWORD,
+    TARGET_TORQUE_UNM,
+    VELOCITY_ACTUAL,
+)
 from drivers.cia402.od import DriveDictionary
 from drivers.cia402.statemachine import Mode
-
-CONTROLWORD = (0x6040, 0)
-STATUSWORD = (0x6041, 0)
-POSITION_ACTUAL = (0x6064, 0)
-VELOCITY_ACTUAL = (0x606C, 0)
-TARGET_TORQUE_UNM = (0x2071, 0)  # manufacturer object, i32 micro N m (DESIGN section 4)
-MODE = (0x6060, 0)
-MODE_DISPLAY = (0x6061, 0)
-CYCLE_PERIOD_US = (0x1006, 0)
-HEARTBEAT_MS = (0x1017, 0)
-DEVICE_TYPE = (0x1000, 0)
 
 
 @dataclass(frozen=True)
@@ -86,8 +89,8 @@ class DriveSetup:
         for sub, value, purpose in ((1, self.rpdo_watchdog_syncs, "RPDO watchdog [SYNC periods]"),
                                     (2, self.sync_watchdog_periods, "SYNC watchdog [nominal periods]"),
                                     (3, self.lockstep_sync_timeout_ms, "lock-step SYNC timeout [ms]")):
-            if od.get(0x2100, sub) is not None:
-                out.append(Expectation(0x2100, sub, value, purpose))
+            if od.get(PROTECTION, sub) is not None:
+                out.append(Expectation(PROTECTION, sub, value, purpose))
         return out
 
     def pdo_cob_id(self, transmit: bool, number: int, node_id: int) -> int:

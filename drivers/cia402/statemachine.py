@@ -71,11 +71,6 @@ def state_name(statusword: int) -> str:
     return state.name if state is not None else f"UNDEFINED(0x{statusword:04X})"
 
 
-def state_bits(state: State) -> int:
-    """Statusword bits 0-3, 5, 6 of ``state`` (voltage enabled, bit 4, is added by the drive)."""
-    return int(state)
-
-
 # --------------------------------------------------------------------------- controlword
 
 

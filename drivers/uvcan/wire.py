@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import struct
 
+import can
+
 from ..frame import (
     CLASSIC_MAX_LEN,
     FD_MAX_LEN,
@@ -174,11 +176,9 @@ def _message_slots_known() -> bool:
     """Whether :class:`can.Message` has exactly the attributes this module fills in.
 
     The receive path builds messages with ``Message.__new__`` and plain attribute stores
-    (about 0.5 us cheaper than ``Message(**kwargs)``). Should a python-can release add an
+    (cheaper than ``Message(**kwargs)``, which parses and checks every keyword). Should a python-can release add an
     attribute, this returns False and the receive path uses the constructor instead.
     """
-    import can
-
     expected = {
         "__weakref__", "arbitration_id", "bitrate_switch", "channel", "data", "dlc",
         "error_state_indicator", "is_error_frame", "is_extended_id", "is_fd",
