@@ -21,18 +21,15 @@ per peer. Frames are delimited by their header (:mod:`drivers.uvcan.wire`). A sm
 is queued as one buffer, all or nothing; should the kernel ever accept only part of one,
 the rest is kept and written before anything else to that peer, so framing never breaks.
 
-Frames read in one burst wait in a short software queue; an eventfd in the epoll set keeps
-``fileno()`` readable while that queue is not empty, so select/asyncio users (python-can's
-Notifier) never sleep on frames that were already read.
+This module is the node and its sending half: the outgoing connections, membership, and the
+counters. The receiving half (listener, incoming connections, the epoll set, parsing the
+stream) is :mod:`drivers.uvcan.receiver`.
 """
 
 from __future__ import annotations
 
-import collections
-import errno
 import fcntl
 import os
-import select
 import socket
 import sys
 import termios
@@ -49,18 +46,11 @@ from . import wire
 from .channel_dir import GENERATION_SLICE as _GEN_SLICE
 from .channel_dir import ChannelDir, ensure_base_dir, list_channels, resolve_base_dir, validate_channel
 from .errors import UVCanClosedError, UVCanConfigError, UVCanFrameError
+from .receiver import Receiver, build_message
 
 _SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
-_HEADER_SIZE = wire.HEADER_SIZE
-_HEADER_UNPACK = wire.HEADER.unpack_from
 _SEQ_MASK = wire.SEQ_MASK
 _FLAG_FD = frame.FLAG_FD
-_FLAG_REMOTE = frame.FLAG_REMOTE
-_FD_MAX_LEN = frame.FD_MAX_LEN
-_FLAG_BITS = frame.FLAG_BITS
-_EPOLLIN = select.EPOLLIN
-#: One read takes up to this much of a connection's queue (about 3,600 classic frames).
-_RX_CHUNK = 65536
 
 
 @dataclass(frozen=True)
@@ -85,20 +75,6 @@ class UVCanStats:
     peers: int
 
 
-class _Incoming:
-    """One connection a frame stream arrives on, and what was left of its last read."""
-
-    __slots__ = ("sock", "recv_into", "last_seq", "partial", "is_rx")
-
-    def __init__(self, sock: socket.socket, is_rx: bool = True):
-        self.sock = sock
-        self.recv_into = sock.recv_into
-        self.last_seq = -1
-        self.partial = b""
-        #: False for the own-echo connection (python-can's is_rx=False, no gap counting).
-        self.is_rx = is_rx
-
-
 class UVCanBus(BusABC):
     """A user-space vcan: ``can.Bus(interface="uvcan", channel="vcan0")``.
 
@@ -114,8 +90,9 @@ class UVCanBus(BusABC):
     :param uvcan_dir: endpoint directory; default ``$UVCAN_DIR``, else
         ``$XDG_RUNTIME_DIR/uvcan``, else ``/tmp/uvcan-<uid>``.
     :param busy_poll_us: a receive that would block first polls without sleeping for up
-        to this long (like SO_BUSY_POLL): waking a sleeping process costs tens of us on
-        these machines; spinning costs a core. Default 0 (sleep at once).
+        to this long (like SO_BUSY_POLL): a frame that arrives meanwhile is taken without
+        the scheduler's wake-up of a sleeping process, at the price of a busy core.
+        Default 0 (sleep at once).
     :param tx_queue_bytes: socket buffer of each connection to a peer, i.e. the depth of
         the queue towards it (SO_SNDBUF: the kernel doubles it and caps it at
         ``net.core.wmem_max``). Default: the kernel's (208 KiB, about 270 frames, like a
@@ -158,7 +135,7 @@ class UVCanBus(BusABC):
             raise UVCanConfigError(
                 f"busy_poll_us must be a number of microseconds from 0 to 1000000, not {busy_poll_us!r}"
             )
-        self._busy_poll_s = busy * 1e-6
+        busy_poll_s = busy * 1e-6
         base, is_default = resolve_base_dir(uvcan_dir)
         ensure_base_dir(base, is_default)
         self.receive_own_messages = bool(receive_own_messages)
@@ -168,11 +145,9 @@ class UVCanBus(BusABC):
         self._lock = threading.Lock()
         self._seq = 0
         self._tx_frames = 0
-        self._rx_frames = 0
         self._tx_dropped = 0
-        self._rx_dropped = 0
-        # Own echoes lost: counted by senders, apart from _rx_dropped which only the
-        # receiving thread updates, so no count is lost to a thread switch.
+        # Own echoes lost: counted by senders, apart from the receiver's rx_dropped which
+        # only the receiving thread updates, so no count is lost to a thread switch.
         self._echo_dropped = 0
         # Outgoing connections by peer name, and the parallel lists the hot path walks.
         self._out: dict[str, socket.socket] = {}
@@ -180,40 +155,28 @@ class UVCanBus(BusABC):
         self._out_sends: list = []
         # Unsent rest of a frame the kernel took only in part, by peer name ("" = own echo).
         self._tails: dict[str, bytes] = {}
-        self._incoming: dict[int, _Incoming] = {}
-        self._pending: collections.deque = collections.deque()
-        self._rxbuf = bytearray(_RX_CHUNK)
-        self._wake_fd = -1
-        self._wake_set = False
-        self._receiving = False
-        self._loop_r: socket.socket | None = None
+        self._rx: Receiver | None = None
         self._loop_w: socket.socket | None = None
         self._loop_send = None
-        self._listener: socket.socket | None = None
-        self._listen_fd = -1
-        self._epoll: select.epoll | None = None
         self._dir: ChannelDir | None = None
         self._gen_map = None
         self._name = ""
         try:
             self._dir = ChannelDir(base, self.channel)
             self._gen_map = self._dir.generation_map
-            self._epoll = select.epoll()
-            self._wake_fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
-            self._epoll.register(self._wake_fd, _EPOLLIN)
+            self._rx = Receiver(busy_poll_s)
+            # Bound once: the receive path makes no attribute lookup on the receiver.
+            self._next_frame = self._rx.next_frame
             if self.receive_own_messages:
-                self._loop_r, self._loop_w = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
-                self._loop_r.setblocking(False)
+                loop_r, self._loop_w = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+                loop_r.setblocking(False)
                 self._loop_w.setblocking(False)
                 if tx_queue_bytes:
                     self._loop_w.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, tx_queue_bytes)
                 self._loop_send = self._loop_w.send
-                self._incoming[self._loop_r.fileno()] = _Incoming(self._loop_r, is_rx=False)
-                self._epoll.register(self._loop_r.fileno(), _EPOLLIN)
+                self._rx.add_echo(loop_r)
             self._name = self._dir.new_endpoint_name()
-            self._listener = self._dir.create_listener(self._name)
-            self._listen_fd = self._listener.fileno()
-            self._epoll.register(self._listen_fd, _EPOLLIN)
+            self._rx.listen(self._dir.create_listener(self._name))
             # Published and listening before the bump: a sender that sees the new
             # generation finds this node and connects, so nothing sent after this
             # constructor returns is missed.
@@ -225,6 +188,7 @@ class UVCanBus(BusABC):
             self._release()
             raise
         self.channel_info = f"uvcan channel {self.channel!r} ({self._dir.path})"
+        self._rx.label = self.channel_info
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
     # -- membership ----------------------------------------------------------------------
@@ -398,131 +362,6 @@ class UVCanBus(BusABC):
 
     # -- receiving -------------------------------------------------------------------------
 
-    def _next_frame(self, timeout: Optional[float]):
-        """``(arbitration_id, flags, length, data, is_rx, timestamp)`` or None after ``timeout``."""
-        pending = self._pending
-        if not pending:
-            self._fill(timeout)
-            if not pending:
-                return None
-        frame = pending.popleft()
-        if self._wake_set:
-            if not pending:
-                self._clear_wake()
-        elif pending:
-            self._set_wake()
-        return frame
-
-    def _fill(self, timeout: Optional[float]) -> None:
-        """Wait up to ``timeout`` for ready connections and read what they hold."""
-        # Tells shutdown() from another thread that this thread is using the sockets.
-        self._receiving = True
-        try:
-            if self._is_shutdown:
-                self._check_open("recv")
-            self._fill_now(timeout)
-        finally:
-            self._receiving = False
-
-    def _fill_now(self, timeout: Optional[float]) -> None:
-        try:
-            events = self._wait(timeout)
-        except (ValueError, OSError):
-            if self._is_shutdown:
-                raise UVCanClosedError(f"{self.channel_info} was shut down while receiving") from None
-            raise
-        if not events:
-            return
-        rxbuf = self._rxbuf
-        incoming_map = self._incoming
-        stamp = None
-        fds = [fd for fd, _ in events]
-        for fd in fds:
-            incoming = incoming_map.get(fd)
-            if incoming is None:
-                if fd == self._listen_fd:
-                    # A new peer may have written before we accepted: read it now too.
-                    fds.extend(self._accept())
-                continue
-            try:
-                n = incoming.recv_into(rxbuf)
-            except BlockingIOError:
-                continue
-            except OSError:
-                n = 0
-            if n == 0:
-                self._close_incoming(fd)
-                continue
-            if stamp is None:
-                stamp = time.time()
-            self._parse(incoming, rxbuf, n, stamp)
-
-    def _wait(self, timeout: Optional[float]) -> list:
-        """epoll events within ``timeout`` (spinning first for up to ``busy_poll_us``)."""
-        poll = self._epoll.poll
-        if timeout is not None and timeout <= 0.0:
-            return poll(0)
-        if not self._busy_poll_s:
-            return poll(-1 if timeout is None else timeout)
-        events = poll(0)
-        if events:
-            return events
-        start = now = time.monotonic()
-        spin = self._busy_poll_s if timeout is None else min(self._busy_poll_s, timeout)
-        while now - start < spin:
-            events = poll(0)
-            if events:
-                return events
-            now = time.monotonic()
-        return poll(-1 if timeout is None else max(0.0, timeout - (now - start)))
-
-    def _parse(self, incoming: _Incoming, buf, n: int, stamp: float) -> None:
-        """Queue the whole frames in ``buf[:n]``; keep an incomplete last one for later."""
-        if incoming.partial:
-            buf = bytearray(incoming.partial) + buf[:n]
-            n = len(buf)
-            incoming.partial = b""
-        append = self._pending.append
-        is_rx = incoming.is_rx
-        last = incoming.last_seq
-        dropped = 0
-        frames = 0
-        off = 0
-        while n - off >= _HEADER_SIZE:
-            seq, arbitration_id, flags, length = _HEADER_UNPACK(buf, off)
-            if length > _FD_MAX_LEN:
-                # Not a uvcan frame stream (corruption, or a foreign writer): cut it off.
-                self._close_incoming(incoming.sock.fileno())
-                return
-            end = off + _HEADER_SIZE if flags & _FLAG_REMOTE else off + _HEADER_SIZE + length
-            if end > n:
-                break
-            if last >= 0:
-                gap = (seq - last - 1) & _SEQ_MASK
-                if gap:
-                    dropped += gap
-            last = seq
-            append((arbitration_id, flags, length, buf[off + _HEADER_SIZE : end], is_rx, stamp))
-            frames += 1
-            off = end
-        if off < n:
-            incoming.partial = bytes(buf[off:n])
-        if is_rx:
-            incoming.last_seq = last
-            self._rx_dropped += dropped
-        self._rx_frames += frames
-
-    def _set_wake(self) -> None:
-        os.eventfd_write(self._wake_fd, 1)
-        self._wake_set = True
-
-    def _clear_wake(self) -> None:
-        try:
-            os.eventfd_read(self._wake_fd)
-        except BlockingIOError:
-            pass
-        self._wake_set = False
-
     def _recv_internal(self, timeout: Optional[float]):
         if self._is_shutdown:
             self._check_open("recv")
@@ -536,7 +375,7 @@ class UVCanBus(BusABC):
                 if timeout is not None:
                     timeout = 0.0
                 continue
-            return _build_message(stamp, arbitration_id, flags, length, data, self.channel, is_rx), False
+            return build_message(stamp, arbitration_id, flags, length, data, self.channel, is_rx), False
 
     def recv_raw(self, timeout: Optional[float] = 0.0):
         """Fast path: ``(arbitration_id, flags, data)`` of the next frame, or None.
@@ -561,40 +400,14 @@ class UVCanBus(BusABC):
                 if timeout <= 0.0:
                     return None
 
-    def _accept(self) -> list[int]:
-        """Accept every pending connection; return their fds."""
-        accepted = []
-        while True:
-            try:
-                conn, _ = self._listener.accept()
-            except BlockingIOError:
-                return accepted
-            except OSError as exc:
-                if exc.errno in (errno.ECONNABORTED, errno.EINTR):
-                    continue
-                return accepted
-            conn.setblocking(False)
-            fd = conn.fileno()
-            self._incoming[fd] = _Incoming(conn)
-            self._epoll.register(fd, _EPOLLIN)
-            accepted.append(fd)
-
-    def _close_incoming(self, fd: int) -> None:
-        incoming = self._incoming.pop(fd, None)
-        if incoming is not None:
-            try:
-                self._epoll.unregister(fd)
-            except OSError:
-                pass
-            incoming.sock.close()
-
     # -- python-can plumbing --------------------------------------------------------------
 
     def fileno(self) -> int:
         """An fd that is readable while a frame (or a joining peer) waits: the epoll set."""
-        if self._epoll is None or self._epoll.closed:
+        fd = self._rx.fileno() if self._rx is not None else -1
+        if fd < 0:
             raise UVCanClosedError(f"fileno() on {self.channel_info} after shutdown()")
-        return self._epoll.fileno()
+        return fd
 
     @property
     def stats(self) -> UVCanStats:
@@ -605,9 +418,9 @@ class UVCanBus(BusABC):
                     self._rescan()
         return UVCanStats(
             tx_frames=self._tx_frames,
-            rx_frames=self._rx_frames,
+            rx_frames=self._rx.rx_frames,
             tx_dropped=self._tx_dropped,
-            rx_dropped=self._rx_dropped + self._echo_dropped,
+            rx_dropped=self._rx.rx_dropped + self._echo_dropped,
             peers=len(self._out_sends),
         )
 
@@ -647,31 +460,17 @@ class UVCanBus(BusABC):
                     self._dir.bump_generation()
                 except (OSError, ValueError):
                     pass
-            if self._receiving and self._wake_fd >= 0:
-                # A thread blocked in recv() wakes up, sees the bus closed and raises;
-                # wait for it to let go of the sockets before closing them.
-                os.eventfd_write(self._wake_fd, 1)
-                deadline = time.monotonic() + 2.0
-                while self._receiving and time.monotonic() < deadline:
-                    time.sleep(0.0005)
-            socks = [self._listener, self._loop_r, self._loop_w, *self._out.values()]
-            socks += [inc.sock for inc in self._incoming.values()]
-            for sock in socks:
+            if self._rx is not None:
+                self._rx.close()
+            for sock in [self._loop_w, *self._out.values()]:
                 if sock is not None:
                     sock.close()
             self._out.clear()
-            self._incoming.clear()
             self._tails.clear()
-            self._pending.clear()
             self._out_sends = []
             self._out_names = []
-            self._listener = self._loop_r = self._loop_w = None
+            self._loop_w = None
             self._loop_send = None
-            if self._wake_fd >= 0:
-                os.close(self._wake_fd)
-                self._wake_fd = -1
-            if self._epoll is not None:
-                self._epoll.close()
             if self._dir is not None:
                 self._gen_map = None
                 self._dir.close()
@@ -682,43 +481,3 @@ class UVCanBus(BusABC):
         """The channels that exist in the endpoint directory ($UVCAN_DIR or the default)."""
         base, _ = resolve_base_dir(None)
         return [{"interface": "uvcan", "channel": name} for name in list_channels(base)]
-
-
-if wire.FAST_MESSAGE:
-    _new_message = Message.__new__
-
-    def _build_message(timestamp, arbitration_id, flags, length, data, channel, is_rx):
-        extended, remote, error, fd, brs, esi = _FLAG_BITS[flags]
-        msg = _new_message(Message)
-        msg.timestamp = timestamp
-        msg.arbitration_id = arbitration_id
-        msg.is_extended_id = extended
-        msg.is_remote_frame = remote
-        msg.is_error_frame = error
-        msg.channel = channel
-        msg.dlc = length
-        msg.data = data
-        msg.is_fd = fd
-        msg.is_rx = is_rx
-        msg.bitrate_switch = brs
-        msg.error_state_indicator = esi
-        return msg
-
-else:  # pragma: no cover - only with a python-can whose Message grew new attributes
-
-    def _build_message(timestamp, arbitration_id, flags, length, data, channel, is_rx):
-        extended, remote, error, fd, brs, esi = _FLAG_BITS[flags]
-        return Message(
-            timestamp=timestamp,
-            arbitration_id=arbitration_id,
-            is_extended_id=extended,
-            is_remote_frame=remote,
-            is_error_frame=error,
-            channel=channel,
-            dlc=length,
-            data=None if remote else data,
-            is_fd=fd,
-            is_rx=is_rx,
-            bitrate_switch=brs,
-            error_state_indicator=esi,
-        )

@@ -11,8 +11,8 @@ Layout under the endpoint directory (``uvcan_dir=`` bus option, else ``$UVCAN_DI
 A node binds under a hidden temporary name, listens, and only then renames the socket to
 its ``.ep`` name, so a connect that is refused always means a dead node (never one that
 has not called ``listen`` yet) and the stale file can be removed. Senders read the
-generation from the shared mapping on every send (a few tens of ns) and scan this
-directory only when it has changed.
+generation from the shared mapping on every send (a memory read, no system call) and scan
+this directory only when it has changed.
 """
 
 from __future__ import annotations
