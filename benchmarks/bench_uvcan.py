@@ -40,6 +40,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import can  # noqa: E402
 import numpy as np  # noqa: E402
 
 STAMP = struct.Struct("<Q")
@@ -75,8 +76,6 @@ def percentiles(samples_ns) -> dict:
 
 def _echo_child(channel, uvcan_dir, mode, samples, conn):
     """Answer every ping with a pong, recording the ping's one-way latency."""
-    import can
-
     clock = time.perf_counter_ns
     out = []
     with can.Bus(interface="uvcan", channel=channel, uvcan_dir=uvcan_dir, busy_poll_us=BUSY_POLL_US[mode]) as bus:
@@ -106,8 +105,6 @@ def _echo_child(channel, uvcan_dir, mode, samples, conn):
 
 def _drives_child(channel, uvcan_dir, cycles, conn):
     """An emulator's bus side: per SYNC + 4 RPDO received, answer 4 TPDO2 in one batch."""
-    import can
-
     with can.Bus(interface="uvcan", channel=channel, uvcan_dir=uvcan_dir) as bus:
         conn.send("ready")
         tpdo = [can.Message(arbitration_id=0x280 + node, is_extended_id=False, data=bytes(8)) for node in (1, 2, 3, 4)]
@@ -132,8 +129,6 @@ def cycle_exchange(ctx, uvcan_dir: str, cycles: int) -> dict:
 
     Times from the controller's send_many to its 4th TPDO2 (both sides spin on recv_raw).
     """
-    import can
-
     channel = "cycle"
     with can.Bus(interface="uvcan", channel=channel, uvcan_dir=uvcan_dir) as bus:
         proc, conn = _start(ctx, _drives_child, (channel, uvcan_dir, cycles))
@@ -170,8 +165,6 @@ def cycle_exchange(ctx, uvcan_dir: str, cycles: int) -> dict:
 
 def _count_child(channel, uvcan_dir, mode, conn):
     """Count frames until the sender's end marker, then report counts and drops."""
-    import can
-
     with can.Bus(interface="uvcan", channel=channel, uvcan_dir=uvcan_dir) as bus:
         conn.send("ready")
         count = 0
@@ -227,8 +220,6 @@ def _stop(proc) -> None:
 
 
 def latency(ctx, uvcan_dir: str, mode: str, samples: int) -> dict:
-    import can
-
     channel = f"lat-{mode}"
     with can.Bus(interface="uvcan", channel=channel, uvcan_dir=uvcan_dir, busy_poll_us=BUSY_POLL_US[mode]) as bus:
         proc, conn = _start(ctx, _echo_child, (channel, uvcan_dir, mode, samples))
@@ -270,8 +261,6 @@ def latency(ctx, uvcan_dir: str, mode: str, samples: int) -> dict:
 
 
 def throughput(ctx, uvcan_dir: str, mode: str, frames: int, tx_queue_bytes=None) -> dict:
-    import can
-
     channel = f"thr-{mode}"
     with can.Bus(interface="uvcan", channel=channel, uvcan_dir=uvcan_dir, tx_queue_bytes=tx_queue_bytes) as bus:
         proc, conn = _start(ctx, _count_child, (channel, uvcan_dir, mode))

@@ -16,11 +16,12 @@ import can
 import numpy as np
 import pytest
 
-from drivers.cia402 import DriveFault, FeedbackTimeout, HeartbeatLost, NmtStateChanged, SdoAbort, SdoTimeout
+from drivers.cia402 import DriveError, DriveFault, FeedbackTimeout, HeartbeatLost, NmtStateChanged, SdoAbort, SdoTimeout
 from drivers.cia402.errors import ConfigurationMismatch
 from drivers.cia402.master import Cia402Master, NodesMissing
 from drivers.cia402.nmt import NmtState
-from drivers.cia402.setup import DriveSetup
+from drivers.cia402.objects import CONTROLWORD
+from drivers.cia402.setup import DriveSetup, PdoSetup
 from drivers.cia402.statemachine import State, decode_state
 from plant_emulator.drive.bench_plant import BenchPlant
 from plant_emulator.emulator import Emulator
@@ -297,8 +298,6 @@ def test_discovery_probes_silent_nodes_by_sdo(rig):
 
 
 def test_standard_per_mille_target_torque_for_drives_without_0x2071():
-    from drivers.cia402.setup import CONTROLWORD, PdoSetup
-
     setup = DriveSetup(rpdos={1: PdoSetup(1, (CONTROLWORD, (0x6071, 0)))})
     r = Rig(setup=setup)
     try:
@@ -316,8 +315,6 @@ def test_standard_per_mille_target_torque_for_drives_without_0x2071():
 
 
 def test_enable_before_start_is_a_clear_error(rig):
-    from drivers.cia402 import DriveError
-
     rig.master.discover(2.0)
     rig.master.configure()
     with pytest.raises(DriveError, match="call start"):

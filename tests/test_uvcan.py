@@ -8,12 +8,14 @@ hanging.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import select
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -29,6 +31,7 @@ from drivers.uvcan import (
     UVCanConfigError,
     UVCanFrameError,
 )
+from drivers.uvcan.channel_dir import ChannelDir
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -453,8 +456,6 @@ def test_fileno_is_readable_exactly_while_frames_wait(uvcan_channel):
 
 
 def test_threaded_notifier_and_asyncio_notifier(uvcan_channel):
-    import asyncio
-
     with open_bus(uvcan_channel) as a, open_bus(uvcan_channel) as b:
         reader = can.BufferedReader()
         notifier = can.Notifier(b, [reader], timeout=0.1)
@@ -572,8 +573,6 @@ def test_frame_fields_of_wrong_types(uvcan_channel):
 
 
 def test_shutdown_wakes_a_thread_blocked_in_recv(uvcan_channel):
-    import threading
-
     bus = open_bus(uvcan_channel)
     outcome = {}
 
@@ -593,8 +592,6 @@ def test_shutdown_wakes_a_thread_blocked_in_recv(uvcan_channel):
 
 
 def test_senders_scan_the_directory_only_when_membership_changes(uvcan_channel, monkeypatch):
-    from drivers.uvcan.channel_dir import ChannelDir
-
     scans = []
     real = ChannelDir.endpoint_names
     monkeypatch.setattr(ChannelDir, "endpoint_names", lambda self: scans.append(1) or real(self))
