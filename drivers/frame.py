@@ -124,22 +124,42 @@ class MessageBusAdapter:
     the cyclic path behaves the same over SocketCAN as over uvcan, only a little slower.
     """
 
+    #: How many distinct payload-less frames :meth:`send_raw` keeps built.
+    EMPTY_FRAMES_KEPT = 16
+
     def __init__(self, bus: can.BusABC):
         self.bus = bus
+        self._send = bus.send
+        self._recv = bus.recv
+        # A frame without payload (a cycle's SYNC) is the same every time: its can.Message is
+        # built once, as a bus only reads the messages it sends.
+        self._empty: dict[tuple[int, int], can.Message] = {}
 
     def send_raw(self, arbitration_id: int, data: bytes, flags: int = 0) -> None:
-        self.bus.send(raw_to_message(arbitration_id, flags, data))
+        if data:
+            self._send(raw_to_message(arbitration_id, flags, data))
+            return
+        msg = self._empty.get((arbitration_id, flags))
+        if msg is None:
+            msg = raw_to_message(arbitration_id, flags, data)
+            if len(self._empty) < self.EMPTY_FRAMES_KEPT:
+                self._empty[(arbitration_id, flags)] = msg
+        self._send(msg)
 
     def send_many(self, msgs: Iterable[can.Message]) -> None:
-        send = self.bus.send
+        send = self._send
         for msg in msgs:
             send(msg)
 
     def recv_raw(self, timeout: Optional[float] = 0.0):
-        msg = self.bus.recv(timeout)
+        msg = self._recv(timeout)
         if msg is None:
             return None
-        return message_to_raw(msg)
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            return message_to_raw(msg)
+        # A plain classic data frame, the cyclic path's: no flags, and the payload of a message
+        # that nobody else holds needs no copy.
+        return msg.arbitration_id, 0, msg.data
 
     def __getattr__(self, name):
         # everything else (shutdown, stats, channel_info, ...) is the bus's own
