@@ -14,10 +14,13 @@ DEVICE_TYPE = (0x1000, 0)
 ERROR_REGISTER = (0x1001, 0)
 #: Pre-defined error field (history of EMCY codes): sub 0 the count, 1.. the newest first.
 ERROR_HISTORY = 0x1003
+DEVICE_NAME = (0x1008, 0)
 COB_ID_SYNC = (0x1005, 0)
 CYCLE_PERIOD_US = (0x1006, 0)
 COB_ID_EMCY = (0x1014, 0)
 HEARTBEAT_MS = (0x1017, 0)
+#: Identity: :01 vendor id, :02 product code, :03 revision number, :04 serial number.
+IDENTITY = 0x1018
 
 # -- manufacturer objects of the EDCAL drive -----------------------------------------------
 #: Target torque in micro N m (i32): the command the cyclic RPDO carries.

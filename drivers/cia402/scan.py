@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field
 from drivers.cia402 import cob
 from drivers.cia402.errors import SdoAbort
 from drivers.cia402.master import Cia402Master
+from drivers.cia402.objects import DEVICE_NAME, DEVICE_TYPE, IDENTITY, MODE, MODE_DISPLAY, STATUSWORD
 from drivers.cia402.statemachine import state_name as cia402_state_name
 
 
@@ -74,12 +75,12 @@ def scan_nodes(master: Cia402Master, timeout_s: float = 1.0) -> list[NodeScan]:
                 scan.errors.append(str(exc))
                 return None
 
-        scan.device_type = read(0x1000)
-        scan.vendor_id, scan.product_code, scan.revision, scan.serial = (read(0x1018, s) for s in (1, 2, 3, 4))
-        scan.device_name = read(0x1008)
-        scan.statusword = read(0x6041)
+        scan.device_type = read(*DEVICE_TYPE)
+        scan.vendor_id, scan.product_code, scan.revision, scan.serial = (read(IDENTITY, s) for s in (1, 2, 3, 4))
+        scan.device_name = read(*DEVICE_NAME)
+        scan.statusword = read(*STATUSWORD)
         scan.cia402_state = cia402_state_name(scan.statusword) if scan.statusword is not None else None
-        scan.mode, scan.mode_display = read(0x6060), read(0x6061)
+        scan.mode, scan.mode_display = read(*MODE), read(*MODE_DISPLAY)
         od = master.od[nid]
         for transmit, comm, mapping in ((False, 0x1400, 0x1600), (True, 0x1800, 0x1A00)):
             for n in range(512):
