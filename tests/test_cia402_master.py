@@ -8,6 +8,7 @@ neither side sent (bad traffic, NMT from another tool).
 from __future__ import annotations
 
 import math
+import struct
 import threading
 import time
 import uuid
@@ -319,3 +320,36 @@ def test_enable_before_start_is_a_clear_error(rig):
     rig.master.configure()
     with pytest.raises(DriveError, match="call start"):
         rig.master.enable()
+
+
+class ScriptedRawBus:
+    """A bus with the raw calls (uvcan's fast path) that plays the frames a test queues."""
+
+    def __init__(self):
+        self.rx: list[tuple[int, int, bytearray]] = []
+        self.sent: list[tuple[int, bytes, int]] = []
+
+    def send_raw(self, arbitration_id, data, flags=0):
+        self.sent.append((arbitration_id, bytes(data), flags))
+
+    def send_many(self, msgs):
+        self.sent.extend((m.arbitration_id, bytes(m.data), 0) for m in msgs)
+
+    def recv_raw(self, timeout=0.0):
+        return self.rx.pop(0) if self.rx else None
+
+
+def test_a_raw_bus_gets_the_same_handling_of_frames_before_and_after_the_sync():
+    bus = ScriptedRawBus()
+    m = Cia402Master(bus, feedback_timeout_s=0.05)
+    # queued before the SYNC: a heartbeat, a late TPDO2, an unknown id
+    bus.rx += [(0x701, 0, bytearray([0x05])), (0x281, 0, bytearray(8)), (0x7EE, 0, bytearray(1))]
+    m.send_sync()
+    assert m.nmt_state[0] == NmtState.OPERATIONAL
+    assert m.counters.stale_feedback == 1 and m.counters.unknown_id == 1
+    assert bus.sent == [(0x080, b"", 0)]
+    bus.rx += [(0x280 + n, 0, bytearray(struct.pack("<ii", 10 * n, -n))) for n in (4, 2, 3, 1)]
+    m.collect()
+    assert list(m.position_counts) == [10, 20, 30, 40] and list(m.velocity_counts_per_s) == [-1, -2, -3, -4]
+    m.write(np.array([5, 6, 7, 8], np.int64))
+    assert bus.sent[1:] == [(0x200 + n, struct.pack("<Hi", 0, 4 + n), 0) for n in (1, 2, 3, 4)]
