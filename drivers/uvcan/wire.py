@@ -30,7 +30,6 @@ from ..frame import (
     CLASSIC_MAX_LEN,
     FD_MAX_LEN,
     FD_PADDED_LEN,
-    FLAG_BITS,
     FLAG_BRS,
     FLAG_ERROR,
     FLAG_ESI,
