@@ -8,6 +8,7 @@ neither side sent (bad traffic, NMT from another tool).
 from __future__ import annotations
 
 import math
+import struct
 import threading
 import time
 import uuid
@@ -16,11 +17,12 @@ import can
 import numpy as np
 import pytest
 
-from drivers.cia402 import DriveFault, FeedbackTimeout, HeartbeatLost, NmtStateChanged, SdoAbort, SdoTimeout
+from drivers.cia402 import DriveError, DriveFault, FeedbackTimeout, HeartbeatLost, NmtStateChanged, SdoAbort, SdoTimeout
 from drivers.cia402.errors import ConfigurationMismatch
 from drivers.cia402.master import Cia402Master, NodesMissing
 from drivers.cia402.nmt import NmtState
-from drivers.cia402.setup import DriveSetup
+from drivers.cia402.objects import CONTROLWORD
+from drivers.cia402.setup import DriveSetup, PdoSetup
 from drivers.cia402.statemachine import State, decode_state
 from plant_emulator.drive.bench_plant import BenchPlant
 from plant_emulator.emulator import Emulator
@@ -71,7 +73,7 @@ def test_discovery_configuration_enable_cycles_disable(rig):
     assert sorted(found) == [1, 2, 3, 4] and all(f.heard == "boot-up" for f in found.values())
     assert all(decode_state(int(s)) is State.OPERATION_ENABLED for s in m.statusword)
     assert m.nmt_state == [NmtState.OPERATIONAL] * 4
-    # An independent copy of the plant, fed the same torques one SYNC later (DESIGN 4).
+    # An independent copy of the plant, fed the same torques one SYNC later (docs/bus-protocol.md, section 3).
     shadow = BenchPlant()
     shadow.q[:], shadow.qd[:], shadow.torque[:] = rig.plant.q, rig.plant.qd, rig.plant.torque
     previous = np.zeros(4, np.int64)
@@ -297,8 +299,6 @@ def test_discovery_probes_silent_nodes_by_sdo(rig):
 
 
 def test_standard_per_mille_target_torque_for_drives_without_0x2071():
-    from drivers.cia402.setup import CONTROLWORD, PdoSetup
-
     setup = DriveSetup(rpdos={1: PdoSetup(1, (CONTROLWORD, (0x6071, 0)))})
     r = Rig(setup=setup)
     try:
@@ -316,9 +316,40 @@ def test_standard_per_mille_target_torque_for_drives_without_0x2071():
 
 
 def test_enable_before_start_is_a_clear_error(rig):
-    from drivers.cia402 import DriveError
-
     rig.master.discover(2.0)
     rig.master.configure()
     with pytest.raises(DriveError, match="call start"):
         rig.master.enable()
+
+
+class ScriptedRawBus:
+    """A bus with the raw calls (uvcan's fast path) that plays the frames a test queues."""
+
+    def __init__(self):
+        self.rx: list[tuple[int, int, bytearray]] = []
+        self.sent: list[tuple[int, bytes, int]] = []
+
+    def send_raw(self, arbitration_id, data, flags=0):
+        self.sent.append((arbitration_id, bytes(data), flags))
+
+    def send_many(self, msgs):
+        self.sent.extend((m.arbitration_id, bytes(m.data), 0) for m in msgs)
+
+    def recv_raw(self, timeout=0.0):
+        return self.rx.pop(0) if self.rx else None
+
+
+def test_a_raw_bus_gets_the_same_handling_of_frames_before_and_after_the_sync():
+    bus = ScriptedRawBus()
+    m = Cia402Master(bus, feedback_timeout_s=0.05)
+    # queued before the SYNC: a heartbeat, a late TPDO2, an unknown id
+    bus.rx += [(0x701, 0, bytearray([0x05])), (0x281, 0, bytearray(8)), (0x7EE, 0, bytearray(1))]
+    m.send_sync()
+    assert m.nmt_state[0] == NmtState.OPERATIONAL
+    assert m.counters.stale_feedback == 1 and m.counters.unknown_id == 1
+    assert bus.sent == [(0x080, b"", 0)]
+    bus.rx += [(0x280 + n, 0, bytearray(struct.pack("<ii", 10 * n, -n))) for n in (4, 2, 3, 1)]
+    m.collect()
+    assert list(m.position_counts) == [10, 20, 30, 40] and list(m.velocity_counts_per_s) == [-1, -2, -3, -4]
+    m.write(np.array([5, 6, 7, 8], np.int64))
+    assert bus.sent[1:] == [(0x200 + n, struct.pack("<Hi", 0, 4 + n), 0) for n in (1, 2, 3, 4)]
