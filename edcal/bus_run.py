@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from drivers.bus_budget import BitTiming, CycleConfig, check_cycle_fits, plan_cycle
-from drivers.cia402.master import open_bus
+from drivers.cia402.bus import open_bus
 from edcal.runs import RunRequest, result_record
 from host.checks import SystemReader, can_interfaces
 from host.rt_process import enter_realtime, leave_realtime

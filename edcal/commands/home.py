@@ -29,7 +29,7 @@ from dualv import kinematics as kin
 from dualv.description import load_description
 from user_errors import UserError
 from dualv.workspace import check_pose, format_pose
-from drivers.cia402.master import open_bus
+from drivers.cia402.bus import open_bus
 from edcal.commands._common import add_robot_argument, console, dumps, positive_float
 from edcal.commands.model import parse_pose
 from rt_controller.hardware.base import JointScaling
