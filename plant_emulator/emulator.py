@@ -188,7 +188,7 @@ class EmulatorReport:
     timing: dict = field(default_factory=dict)
     injections: list[dict] = field(default_factory=list)
     #: With the timing of a physical bus (``edcal emulate --bus-timing``): what the modelled
-    #: wire carried (:meth:`drivers.timed_bus.TimedBus.timing_report`); None without.
+    #: wire carried (:meth:`plant_emulator.bus_timing.timed_bus.TimedBus.timing_report`); None without.
     bus_timing: dict | None = None
 
     def to_dict(self) -> dict:
@@ -323,7 +323,7 @@ class Emulator:
         # sending: frames of a SYNC are collected and go out together
         self._batch: list[tuple[int, bytes]] | None = None
         self._held: deque[tuple[float, list[tuple[int, bytes]]]] = deque()
-        # The raw fast path (uvcan, or a bus in front of it such as drivers.timed_bus.TimedBus):
+        # The raw fast path (uvcan, or a bus in front of it such as plant_emulator.bus_timing.timed_bus.TimedBus):
         # frames as (id, flags, data), a cycle's frames in one send_many.
         self._raw = all(callable(getattr(bus, name, None)) for name in ("recv_raw", "send_raw", "send_many"))
         self._msg_pool: list[can.Message] = []

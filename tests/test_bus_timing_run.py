@@ -1,5 +1,5 @@
 """What a physical bus does to the loop: `edcal emulate --bus-timing` puts a modelled 1 Mbit/s
-classic CAN wire between the controller and the drives (drivers.timed_bus).
+classic CAN wire between the controller and the drives (plant_emulator.bus_timing.timed_bus).
 
 One cycle (SYNC, four TPDO2, four RPDO1) takes 1055 us of worst-case wire at 1 Mbit/s
 (DESIGN section 4): 800 Hz fits and runs to the end, with the feedback never earlier than the

@@ -1,4 +1,4 @@
-"""The modelled CAN wire (drivers.can_medium): wire times, one frame at a time, arbitration by
+"""The modelled CAN wire (plant_emulator.bus_timing.medium): wire times, one frame at a time, arbitration by
 identifier, first in first out per transmitter, full queues dropping, against hand-computed
 frame times (worst-case stuffing, kernel can/length.h: SYNC 55 bits, a 6-byte RPDO1 115 bits, an
 8-byte TPDO2 135 bits, each with its 3-bit intermission)."""
@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 
 from drivers.can_frames import BitTiming, frame_time_s
-from drivers.can_medium import CanMedium, arbitration_key
+from plant_emulator.bus_timing.medium import CanMedium, arbitration_key
 from drivers.frame import FLAG_BRS, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
 
 US = 1e-6

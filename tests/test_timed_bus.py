@@ -13,7 +13,8 @@ import can
 import pytest
 
 from drivers.can_frames import BitTiming
-from drivers.timed_bus import TimedBus
+from drivers.frame import RawBus, raw_bus
+from plant_emulator.bus_timing.timed_bus import TimedBus
 
 US = 1e-6
 
@@ -38,6 +39,12 @@ def virtual_pair(request):
     yield host, drives, clock
     drives.shutdown()
     host.shutdown()
+
+
+def test_the_timed_bus_is_a_raw_bus(virtual_pair):
+    """The emulator takes it as it is (no adapter): its fast path runs through the model."""
+    _, drives, _ = virtual_pair
+    assert isinstance(drives, RawBus) and raw_bus(drives) is drives
 
 
 def test_the_sync_arrives_after_its_wire_time_and_the_feedback_in_node_order(virtual_pair):

@@ -19,7 +19,7 @@ LOCKSTEP_BUSY_POLL_US = 2000.0
 
 
 def register(subparsers) -> None:
-    from drivers.can_medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE
+    from plant_emulator.bus_timing.medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE
     from edcal.commands.bus_budget import parse_bitrate
     from plant_emulator.faults import GRAMMAR
 
@@ -195,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
     # SYNC and RPDOs as FD frames (edcal run --fd), and the drives answer in kind.
     bus = open_bus(args.interface, args.channel, **({"fd": True} if args.interface == "socketcan" else {}))
     if timing is not None:
-        from drivers.timed_bus import TimedBus
+        from plant_emulator.bus_timing.timed_bus import TimedBus
 
         bus = TimedBus(bus, timing, host_queue=args.host_queue, node_queue=args.node_queue)
     mode = "lock-step" if lockstep else "real time"

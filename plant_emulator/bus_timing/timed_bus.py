@@ -2,7 +2,8 @@
 
 :class:`TimedBus` wraps the bus of one node that stands for *all* the other nodes of a
 physical bus (the emulator, which plays the four drives): every frame it receives from the
-virtual bus and every frame it sends crosses a :class:`~drivers.can_medium.CanMedium` first,
+virtual bus and every frame it sends crosses a :class:`~plant_emulator.bus_timing.medium.CanMedium`
+first,
 which holds it for its wire time, one frame at a time, lowest identifier first. So the
 emulator sees the controller's SYNC when its last bit would have crossed the wire, the
 controller sees a drive's TPDO only after the SYNC, the TPDOs of the drives with lower node
@@ -22,6 +23,10 @@ host sent a frame, not when it crossed the wire. The wrapper keeps time by being
 ``recv_raw``/``recv`` deliver due frames, so the wrapped node must poll often (the
 emulator's real-time loop spins on ``recv_raw(0)``); how late delivery ran behind the model
 is reported. Error frames bypass the model.
+
+The bus is a :class:`drivers.frame.RawBus` (``send_raw``, ``send_many``, ``recv_raw``), so the
+emulator's fast path runs through it unchanged; the wrapped bus is reached through
+:func:`drivers.frame.raw_bus`, one path for uvcan and for any other python-can bus.
 """
 
 from __future__ import annotations
@@ -34,8 +39,8 @@ import numpy as np
 from can import BusABC, CanProtocol, Message
 
 from drivers.can_frames import BitTiming
-from drivers.can_medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE, CanMedium, histogram_summary
-from drivers.frame import FLAG_ERROR, flags_of, raw_to_message
+from plant_emulator.bus_timing.medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE, CanMedium, histogram_summary
+from drivers.frame import FLAG_ERROR, flags_of, raw_bus, raw_to_message
 
 HOST = "host"
 #: A wait for the next event shorter than this spins instead of sleeping (epoll sleeps in
@@ -60,13 +65,13 @@ class TimedBus(BusABC):
                  node_queue: int = DEFAULT_NODE_QUEUE, clock: Callable[[], float] = time.monotonic,
                  **kwargs: object):
         self.inner = inner
+        #: the wrapped bus in the raw form (itself on uvcan, an adapter on any other bus)
+        self._inner_raw = raw_bus(inner)
         self.timing = timing
         self.medium = CanMedium(timing, queue_limits={HOST: host_queue}, default_queue=node_queue)
         self.host_queue = host_queue
         self.node_queue = node_queue
         self._clock = clock
-        self._raw = callable(getattr(inner, "recv_raw", None)) and callable(getattr(inner, "send_raw", None))
-        self._send_many_inner = getattr(inner, "send_many", None)
         #: frames from the host that crossed the wire, for the wrapped node: (id, flags, data)
         self._arrived: deque = deque()
         self._late = np.zeros(_LATE_BINS + 1, np.int64)
@@ -84,7 +89,7 @@ class TimedBus(BusABC):
         """Take what the virtual bus holds as the host's, decide the wire up to ``now``, deliver."""
         medium = self.medium
         while True:
-            frame = self._inner_poll()
+            frame = self._inner_raw.recv_raw(0.0)
             if frame is None:
                 break
             cob_id, flags, data = frame
@@ -111,17 +116,9 @@ class TimedBus(BusABC):
         if out:
             self._send_inner(out)
 
-    def _inner_poll(self):
-        if self._raw:
-            return self.inner.recv_raw(0.0)
-        msg = self.inner.recv(timeout=0.0)
-        if msg is None:
-            return None
-        return msg.arbitration_id, flags_of(msg), (b"" if msg.is_remote_frame else msg.data)
-
     def _send_inner(self, frames: list) -> None:
-        inner = self.inner
-        if len(frames) > 1 and self._send_many_inner is not None and not any(f[1] for f in frames):
+        inner = self._inner_raw
+        if len(frames) > 1 and not any(f[1] for f in frames):
             pool = self._out_pool
             while len(pool) < len(frames):
                 pool.append(Message(is_extended_id=False))
@@ -130,13 +127,10 @@ class TimedBus(BusABC):
                 m.arbitration_id = cob_id
                 m.data = data
                 m.dlc = len(data)
-            self._send_many_inner(msgs)
+            inner.send_many(msgs)
             return
         for cob_id, flags, data in frames:
-            if self._raw:
-                inner.send_raw(cob_id, data, flags)
-            else:
-                inner.send(raw_to_message(cob_id, flags, data))
+            inner.send_raw(cob_id, data, flags)
 
     def _offer_own(self, cob_id: int, flags: int, data) -> None:
         now = self._clock()
@@ -196,12 +190,7 @@ class TimedBus(BusABC):
             # nothing due for a while: sleep on the virtual bus (a frame wakes us), for ever
             # when nothing is on the wire and no deadline was given
             sleep = None if wait == float("inf") else wait - 1e-3
-            if self._raw:
-                frame = self.inner.recv_raw(sleep)
-            else:
-                msg = self.inner.recv(timeout=sleep)
-                frame = None if msg is None else (msg.arbitration_id, flags_of(msg),
-                                                  b"" if msg.is_remote_frame else msg.data)
+            frame = self._inner_raw.recv_raw(sleep)
             now = clock()
             if frame is not None:
                 cob_id, flags, data = frame
