@@ -19,7 +19,7 @@ X_ddot = 0), give
     M = sum m J_v^T J_v + I J_w^T J_w,   h = sum m J_v^T a_bias + I J_w^T w_bias
 
 (planar bodies have no gyroscopic term). Joint torques enter as Jm^T Gamma, the virtual power
-of the actuators. Kinematic quantities (DESIGN section 3, dualv.kinematics):
+of the actuators. Kinematic quantities (docs/robot.md, kinematics; dualv.kinematics):
 
     q_dot_i = Jm_i X_dot,   q_ddot_i = Jm_i X_ddot + b_i,   b_i = (Jm_dot X_dot)_i
     B_dot = l1 u' q_dot,         B_ddot bias = l1 u' b - l1 u q_dot^2

@@ -4,7 +4,7 @@ The :class:`Emulator` owns a python-can bus, the :class:`~plant_emulator.drive.D
 objects (node ids 1..4 = joints 1..4) and the plant. It routes every received frame
 (NMT to all nodes, SYNC to the cycle orchestration, SDO/RPDO to the node whose COB-ID
 it is), runs the nodes' timers (heartbeat, SDO timeout, SYNC watchdog) and, on each
-SYNC, does the cycle of DESIGN section 4, feedback first:
+SYNC, does the cycle of docs/bus-protocol.md, section 3 ("One cycle"), feedback first:
 
 1. ``feedback = plant.sample([elapsed_s])``: the plant integrates up to this SYNC under the
    torque that was active and latches the encoders;

@@ -200,7 +200,6 @@ class FaultPlan:
         self._drops_tx = [i for i in self.injections if i.kind == "drop" and i.sent]
         self._at_sync = [i for i in self.injections if i.kind in ("delay", "corrupt", "freeze", "fault", "die")]
         self._timed = [i for i in self.injections if i.kind in ("fault", "die") and i.at_s is not None]
-        self._frozen = [i for i in self.injections if i.kind == "freeze"]
 
     # ------------------------------------------------------------------ parsing
 
@@ -324,9 +323,6 @@ class FaultPlan:
             rng = self._rng("garbage", cob_id)
             return bytes(rng.getrandbits(8) for _ in range(len(data)))
         return data[:-1] if len(data) == 8 else data + b"\0"
-
-    def frozen_joints(self) -> list[int]:
-        return [i.joint for i in self._frozen if i.active]
 
     # ------------------------------------------------------------------ report
 

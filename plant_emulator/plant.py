@@ -2,8 +2,8 @@
 pipeline and encoders.
 
 :meth:`Plant.sync` is the single entry point, used unchanged by the in-process simulation and
-by the emulator on the bus, so the two are bit-for-bit identical. At SYNC k (DESIGN, cycle
-timeline, lock-step):
+by the emulator on the bus, so the two are bit-for-bit identical. At SYNC k (docs/bus-protocol.md,
+section 3, "One cycle", lock-step):
 
 1. integrate t_{k-1} -> t_k with the torque that was active (first-order drive lag toward the
    clamped command, solved exactly inside every RK4 stage), in ``substeps`` RK4 steps;

@@ -2,7 +2,7 @@
 classic CAN wire between the controller and the drives (plant_emulator.bus_timing.timed_bus).
 
 One cycle (SYNC, four TPDO2, four RPDO1) takes 1055 us of worst-case wire at 1 Mbit/s
-(DESIGN section 4): 800 Hz fits and runs to the end, with the feedback never earlier than the
+(docs/deployment.md, section 2): 800 Hz fits and runs to the end, with the feedback never earlier than the
 595 us the SYNC and the four TPDO2 need (the tests check that the loop runs to the end, not
 how well it tracks on this shared machine: that is the host's share); 1 kHz does not fit: the controller's lower identifiers
 win every arbitration, the drives' feedback never crosses, and the controller stops on missing

@@ -114,7 +114,7 @@ def test_arbitration_order_of_the_identifier_field():
 
 def test_a_10_khz_cycle_does_not_fit_1_mbit_the_host_starves_the_drives_and_queues_overflow():
     """SYNC + 4 RPDO1 from the host every 100 us, each drive answering a SYNC with a TPDO2:
-    1055 us of wire per 100 us period (DESIGN section 4). The host's identifiers (0x080,
+    1055 us of wire per 100 us period (docs/deployment.md, section 2). The host's identifiers (0x080,
     0x201..) are all lower than the TPDO2s' (0x281..), and its queue never empties: no
     feedback ever crosses the wire."""
     m = CanMedium(ONE_MBIT, queue_limits={"host": 10})

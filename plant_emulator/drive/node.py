@@ -3,7 +3,7 @@
 The node is a functional core: it owns no bus and no clock. The emulator hands it the
 frames addressed to it and the current wall time, and the node answers through the
 ``send(cob_id, data)`` callable it was built with. The SYNC cycle is split in two calls
-around the shared plant (DESIGN, bus protocol, lock-step)::
+around the shared plant (docs/bus-protocol.md, section 3, "One cycle")::
 
     torque_unm, enabled = node.sync_command(now)   # apply RPDOs received since the last SYNC
     feedback = plant.sync(torques, enables)        # integrate, apply new torque, sample encoders
@@ -44,6 +44,13 @@ from drivers.cia402 import cob
 from drivers.cia402.abort import AbortCode
 from drivers.cia402.emcy import EmcyCode, emcy_frame, emcy_meaning, register_bits_for
 from drivers.cia402.nmt import NmtCommand, NmtState
+from drivers.cia402.objects import (
+    ERROR_REGISTER, ERROR_HISTORY, COB_ID_SYNC, CYCLE_PERIOD_US, COB_ID_EMCY, HEARTBEAT_MS,
+    TARGET_TORQUE_UNM, TORQUE_ACTUAL_UNM, PROTECTION, FAULT_INJECTION, TRAFFIC_COUNTERS,
+    ERROR_CODE, CONTROLWORD, STATUSWORD, QUICK_STOP_OPTION, MODE, MODE_DISPLAY,
+    POSITION_ACTUAL, VELOCITY_ACTUAL, TARGET_TORQUE_PERMILLE, RATED_TORQUE_MNM,
+    TORQUE_ACTUAL_PERMILLE, ENCODER_INCREMENTS, MOTOR_REVOLUTIONS,
+)
 from drivers.cia402.od import DriveDictionary, ObjectAccessError, ObjectEntry, Value
 from drivers.cia402.statemachine import Mode, State, Status, next_state, power_stage_on
 from drivers.units import nm_to_micro_nm
@@ -52,32 +59,6 @@ from plant_emulator.drive.report import FaultRecord, NodeReport, TrafficCounters
 from plant_emulator.drive.sdo_server import SdoServer
 
 Send = Callable[[int, bytes], None]
-
-# Objects with behaviour (their types and access still come from the EDS).
-ERROR_REGISTER = (0x1001, 0)
-ERROR_HISTORY = 0x1003
-COB_ID_SYNC = (0x1005, 0)
-CYCLE_PERIOD_US = (0x1006, 0)
-COB_ID_EMCY = (0x1014, 0)
-HEARTBEAT_MS = (0x1017, 0)
-TARGET_TORQUE_UNM = (0x2071, 0)
-TORQUE_ACTUAL_UNM = (0x2077, 0)
-PROTECTION = 0x2100  # :01 RPDO watchdog, :02 SYNC watchdog periods, :03 lock-step ms, :04 rpm, :05 action
-FAULT_INJECTION = (0x2F00, 0)
-TRAFFIC_COUNTERS = 0x2F01
-ERROR_CODE = (0x603F, 0)
-CONTROLWORD = (0x6040, 0)
-STATUSWORD = (0x6041, 0)
-QUICK_STOP_OPTION = (0x605A, 0)
-MODE = (0x6060, 0)
-MODE_DISPLAY = (0x6061, 0)
-POSITION_ACTUAL = (0x6064, 0)
-VELOCITY_ACTUAL = (0x606C, 0)
-TARGET_TORQUE_PERMILLE = (0x6071, 0)
-RATED_TORQUE_MNM = (0x6076, 0)
-TORQUE_ACTUAL_PERMILLE = (0x6077, 0)
-ENCODER_INCREMENTS = (0x608F, 1)
-MOTOR_REVOLUTIONS = (0x608F, 2)
 
 ACCEPTED_MODES = frozenset((Mode.NONE, Mode.CYCLIC_SYNC_TORQUE))
 
@@ -251,10 +232,6 @@ class DriveNode:
                 self._set_state(State.QUICK_STOP_ACTIVE)
 
     # ================================================================== frames
-
-    def receive_ids(self) -> list[int]:
-        """Identifiers this node consumes besides NMT and SYNC: its SDO request and valid RPDOs."""
-        return [cob.sdo_request(self.node_id)] + [c.cob_id for c in self._rpdos if c.valid]
 
     def receive_routes(self) -> list[tuple[int, pdo.PdoChannel | None]]:
         """``(cob_id, channel)`` of what this node consumes: its SDO request (channel None) and

@@ -33,10 +33,6 @@ def is_pdo_comm(index: int) -> bool:
     return RPDO_COMM <= index < RPDO_COMM + 0x200 or TPDO_COMM <= index < TPDO_COMM + 0x200
 
 
-def is_pdo_map(index: int) -> bool:
-    return RPDO_MAP <= index < RPDO_MAP + 0x200 or TPDO_MAP <= index < TPDO_MAP + 0x200
-
-
 @dataclass
 class PdoChannel:
     """One RPDO or TPDO: its current parameters and its run-time state."""

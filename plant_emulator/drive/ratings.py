@@ -17,18 +17,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from drivers.cia402.objects import (
+    CONTINUOUS_TORQUE_MNM, ENCODER_INCREMENTS, I2T_TIME_MS, MAX_MOTOR_SPEED_RPM, MAX_TORQUE_PERMILLE,
+    MOTOR_REVOLUTIONS, OVERSPEED_RPM, PEAK_TORQUE_MNM, RATED_TORQUE_MNM, TARGET_TORQUE_PERMILLE,
+)
 from drivers.cia402.od import DriveDictionary, ObjectEntry
-
-PEAK_TORQUE_MNM = (0x2110, 1)
-CONTINUOUS_TORQUE_MNM = (0x2110, 2)
-I2T_TIME_MS = (0x2110, 3)
-OVERSPEED_RPM = (0x2100, 4)
-MAX_TORQUE_PERMILLE = (0x6072, 0)
-TARGET_TORQUE_PERMILLE = (0x6071, 0)
-RATED_TORQUE_MNM = (0x6076, 0)
-MAX_MOTOR_SPEED_RPM = (0x6080, 0)
-ENCODER_INCREMENTS = (0x608F, 1)
-MOTOR_REVOLUTIONS = (0x608F, 2)
 
 
 @dataclass(frozen=True)
