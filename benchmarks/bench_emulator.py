@@ -92,7 +92,7 @@ def in_process(cycles: int) -> dict:
     with can.Bus(interface="uvcan", channel=channel) as emu_bus, can.Bus(interface="uvcan", channel=channel) as peer:
         emu = Emulator(emu_bus, plant, cycle_period_s=1e-4)
         emu.start()
-        dispatch = emu._dispatch  # the receive loop's entry point, minus the receive call
+        dispatch = emu.router.dispatch  # the receive loop's entry point, minus the receive call
         clock = time.monotonic
         for nid in (1, 2, 3, 4):
             dispatch(0x600 + nid, 0, sdo.initiate_download_expedited(0x6060, 0, b"\x0a"), clock())

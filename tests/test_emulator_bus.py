@@ -177,7 +177,7 @@ def test_the_feedback_goes_out_before_the_drives_bookkeeping(wire):
 
 def test_the_fused_feedback_on_uvcan_sends_what_the_general_path_sends(uvcan_channel):
     """On uvcan the emulator packs the default TPDO2 straight into its frames; the frames are
-    those of the general path (virtual bus), through remapping, NMT and saturation."""
+    those of the general path (fusing off, virtual bus), through remapping, NMT and saturation."""
     from plant_emulator.drive.bench_plant import BenchPlant
 
     def script():
@@ -197,19 +197,20 @@ def test_the_fused_feedback_on_uvcan_sends_what_the_general_path_sends(uvcan_cha
                 frames.append((0x000, b"\x01\x04"))
             yield frames + [(0x080, b"")]
 
-    def run(emu_bus, peer_recv):
+    def run(emu_bus, peer_recv, fuse):
         # joint 4 crosses the i32 range of 0x6064 (the drives saturate) after about 50 SYNC
         near_limit = (2**31 - 1 - 800) / 1_280_000 * 2 * np.pi
         plant = BenchPlant(1e-4, initial_q_rad=np.array([0.0, 1.0, -2.0, near_limit]))
         emu = Emulator(emu_bus, plant)
+        emu.sync.fuse = fuse  # white box: the general path on the virtual bus, for comparison
         emu.start()
         fused = []
-        bookkeeping = emu._sync_bookkeeping  # white box: which SYNCs took the fused packing
+        bookkeeping = emu.sync._bookkeeping  # white box: which SYNCs took the fused packing
 
         def spy(*args):
             fused.append(args[6])
             return bookkeeping(*args)
-        emu._sync_bookkeeping = spy
+        emu.sync._bookkeeping = spy
         out = []
         for frames in script():
             for cob_id, data in frames:
@@ -220,9 +221,11 @@ def test_the_fused_feedback_on_uvcan_sends_what_the_general_path_sends(uvcan_cha
     import uuid as _uuid
     virtual = "fv" + _uuid.uuid4().hex[:8]
     with can.Bus(interface="virtual", channel=virtual) as a, can.Bus(interface="virtual", channel=virtual) as b:
-        expected, _ = run(a, lambda: [(m.arbitration_id, bytes(m.data)) for m in iter(lambda: b.recv(0), None)])
+        expected, general_fused = run(a, lambda: [(m.arbitration_id, bytes(m.data)) for m in iter(lambda: b.recv(0), None)],
+                                      False)
     with can.Bus(interface="uvcan", channel=uvcan_channel) as a, can.Bus(interface="uvcan", channel=uvcan_channel) as b:
-        got, fused = run(a, lambda: [(f[0], bytes(f[2])) for f in iter(lambda: b.recv_raw(0.01), None)])
+        got, fused = run(a, lambda: [(f[0], bytes(f[2])) for f in iter(lambda: b.recv_raw(0.01), None)], True)
+    assert general_fused == 0
     assert got == expected
     assert 20 < fused < 60  # the fused packing ran, and not while node 2 or 4 could not use it
     last = {c: d for frames in got for c, d in frames if c == 0x284}

@@ -140,7 +140,7 @@ def test_plant_time_follows_the_clock_through_jitter_and_gaps():
         gap = PERIOD * (1 + 0.3 * rng.standard_normal()) if k % 50 else 7.3 * PERIOD  # late SYNCs too
         rig.cycle(0, gap=max(gap, 1e-6))
     report = rig.emu.report()
-    wall = rig.clock.t - rig.emu._first_sync
+    wall = rig.clock.t - rig.emu.plant_clock.first_sync
     # Integrated up to the last SYNC or between-SYNC step, minus less than one sub-step.
     assert wall - 1.5 * PERIOD - 1e-4 <= plant.time_s <= wall + 1e-9
     assert report.mode == "real time" and report.plant_advances >= 12  # the 7.3-period gaps

@@ -1,0 +1,264 @@
+"""One SYNC: the plant, the drives' bookkeeping and their frames, feedback first.
+
+:meth:`SyncCycle.run` does the cycle of docs/bus-protocol.md, section 3 ("One cycle"). A plant
+with the two halves of a step (``sample``, ``apply``) has its feedback sent before any of the
+bookkeeping:
+
+1. ``plant.sample``: integrate up to this SYNC under the torque that was active, latch the
+   encoders;
+2. the synchronous TPDOs that map only position and velocity actual (the default TPDO2) go
+   out at once, in one ``send_many``: packed straight into prepared frames when every node
+   has the default mapping (:attr:`DriveNode.fast_sample`, the fused feedback), else through
+   ``node.sync_sample``;
+3. the bookkeeping: ``node.sync_command`` for every node (the RPDO received since the last
+   SYNC takes effect now), ``plant.apply``, ``node.sync_feedback`` (protections, the other
+   synchronous TPDOs, TPDO1 on change, EMCY); these frames go out together after the feedback.
+
+A plant with ``sync`` only is served in the combined order: the commands, ``plant.sync``,
+the feedback, all frames at the end. Both orders share the commands, the fault actions of the
+SYNC, the feedback to the nodes and the flush of the frames; only the fused feedback has a
+path of its own, because it is the one that runs ten thousand times a second.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Callable
+
+import can
+import numpy as np
+
+from drivers.cia402.emcy import EmcyCode
+from drivers.frame import FLAG_BRS, FLAG_FD
+from plant_emulator.faults import SyncActions
+from plant_emulator.transmit import Frames
+
+
+class SyncCycle:
+    """The SYNCs of ``nodes`` around ``plant``.
+
+    :param clock: the plant clock (:mod:`plant_emulator.plant_clock`).
+    :param wall: the wall clock (the timing of the SYNC's parts).
+    :param transmitter: the send path (:class:`~plant_emulator.transmit.Transmitter`).
+    :param hooks: the fault hooks (:class:`~plant_emulator.fault_hooks.FaultHooks`).
+    """
+
+    def __init__(self, nodes, plant, *, clock, wall: Callable[[], float], transmitter, hooks):
+        self.nodes = nodes
+        self.plant = plant
+        self.clock = clock
+        self._wall = wall
+        self._tx = transmitter
+        self._hooks = hooks
+        n = len(nodes)
+        #: the command the plant applies (target torque [micro N m]) and whether each drive applies it
+        self.cmd = np.zeros(n, np.int64)
+        self.enabled = np.zeros(n, bool)
+        #: A plant that offers the two halves of a step lets the feedback go out first.
+        self.split = callable(getattr(plant, "sample", None)) and callable(getattr(plant, "apply", None))
+        #: Pack the feedback straight into prepared frames when the nodes allow it (a test turns
+        #: it off to compare with the general path).
+        self.fuse = True
+        #: The fused feedback of the last SYNC's nodes (see _build_plan); None: to be built.
+        self._plan = None
+        self._limit_reported = False
+
+    def run(self, node_indices: list[int], now: float, k: int) -> tuple[float, float]:
+        """SYNC number ``k``, arrived at ``now``, for the nodes ``node_indices``.
+
+        Returns when its feedback was handed to the bus and the time spent in the plant."""
+        if self.split:
+            return self._split(node_indices, now, k)
+        return self._combined(node_indices, now, k)
+
+    def invalidate_plan(self) -> None:
+        """A node's early TPDOs or the TPDOs' frame format changed: rebuild the fused plan."""
+        self._plan = None
+
+    # ------------------------------------------------------------------ the two orders
+
+    def _split(self, node_indices: list[int], now: float, k: int) -> tuple[float, float]:
+        """Sample, send the feedback, then the drives' bookkeeping and the new commands."""
+        wall = self._wall
+        t_plant = wall()
+        fb = self.clock.sample_at(now)
+        plant_s = wall() - t_plant
+        pos = fb.position_counts.tolist()
+        vel = fb.velocity_counts_per_s.tolist()
+        fast = self._plan
+        hooks = self._hooks
+        if (hooks.sync_plain and fast is not None and fast[0] is node_indices and fast[1] is not None
+                and -fast[3] < min(vel) and max(vel) < fast[3] and not hooks.frozen and not self._tx.dead):
+            # the common case: every node's feedback packed straight into its frame
+            try:
+                fast[1](pos, vel)
+            except struct.error:  # beyond i32: the nodes saturate (below)
+                pass
+            else:
+                self._tx.send_prepared(fast[2])
+                t_fed = wall()
+                return t_fed, self._bookkeeping(node_indices, now, k, fb, pos, vel, True, None, None, plant_s)
+        acts = hooks.at_sync(k, now, pos, vel)
+        if self._tx.dead:
+            return wall(), plant_s  # power loss at this SYNC: the drives say nothing
+        if fast is None or fast[0] is not node_indices:
+            self._build_plan(node_indices)  # for the next SYNC
+        early: Frames = []
+        nodes = self.nodes
+        for i in node_indices:
+            nodes[i].sync_sample(pos[i], vel[i], now, early)
+        if acts is not None and acts.delay is not None:
+            pass  # held together with the rest of the SYNC's frames, after the bookkeeping
+        elif early:
+            self._flush(early, acts, k, now)
+            early = []
+        t_fed = wall()
+        return t_fed, self._bookkeeping(node_indices, now, k, fb, pos, vel, False, acts, early, plant_s)
+
+    def _bookkeeping(self, node_indices: list[int], now: float, k: int, fb, pos: list[int],
+                     vel: list[int], fused: bool, acts: SyncActions | None,
+                     early: Frames | None, plant_s: float) -> float:
+        """The rest of a split SYNC once its feedback is out: new commands, state machines,
+        watchdogs, ``plant.apply``, protections, TPDO1/EMCY. ``early``: feedback frames an
+        injected delay holds with these. Returns the time spent in the plant (``plant_s``, the
+        sample's, plus the apply's)."""
+        wall = self._wall
+        tx = self._tx
+        tx.batch = batch = []
+        try:
+            self._commands(node_indices, now)
+            t_apply = wall()
+            lim = self.plant.apply(self.cmd, self.enabled).tolist()
+            self._check_travel(node_indices)
+            self.clock.after_apply()
+            plant_s += wall() - t_apply
+            tq = fb.torque_actual_nm.tolist()
+            if acts is not None:
+                self._hooks.apply_faults(acts, now)
+            self._feedback(node_indices, pos, vel, tq, lim, now, fused)
+        finally:
+            tx.batch = None
+        if early:
+            batch = early + batch
+        self._flush(batch, acts, k, now)
+        prepare = self.clock.prepare
+        if prepare is not None:
+            # lock-step: integrate the coming period now, while the controller computes, so
+            # the next SYNC only latches the encoders (bit-identical, see Plant.prepare)
+            t_prep = wall()
+            prepare()
+            plant_s += wall() - t_prep
+        return plant_s
+
+    def _combined(self, node_indices: list[int], now: float, k: int) -> tuple[float, float]:
+        """A plant with ``sync`` only: commands, plant, feedback, the frames together at the end."""
+        wall = self._wall
+        tx = self._tx
+        tx.batch = batch = []
+        try:
+            self._commands(node_indices, now)
+            t_plant = wall()
+            fb = self.clock.sync(self.cmd, self.enabled, now)
+            plant_s = wall() - t_plant
+            pos = fb.position_counts.tolist()
+            vel = fb.velocity_counts_per_s.tolist()
+            tq = fb.torque_actual_nm.tolist()
+            lim = fb.torque_limited.tolist()
+            acts = self._hooks.at_sync(k, now, pos, vel)
+            if acts is not None and acts.die is None:
+                self._hooks.apply_faults(acts, now)
+            self._feedback(node_indices, pos, vel, tq, lim, now, False)
+        finally:
+            tx.batch = None
+        self._flush(batch, acts, k, now)
+        return wall(), plant_s
+
+    # ------------------------------------------------------------------ shared steps
+
+    def _commands(self, node_indices: list[int], now: float) -> None:
+        """Every node's command from this SYNC on (RPDOs received since the last one, state
+        machine, RPDO watchdog)."""
+        nodes, cmd, enabled = self.nodes, self.cmd, self.enabled
+        for i in node_indices:
+            cmd[i], enabled[i] = nodes[i].sync_command(now)
+
+    def _feedback(self, node_indices: list[int], pos: list[int], vel: list[int], tq: list[float],
+                  lim: list[bool], now: float, fused: bool) -> None:
+        nodes = self.nodes
+        for i in node_indices:
+            nodes[i].sync_feedback(pos[i], vel[i], tq[i], lim[i], now, sampled=fused)
+
+    def _flush(self, frames: Frames, acts: SyncActions | None, k: int, now: float) -> None:
+        """A SYNC's frames onto the bus, through the fault plan when it acts on them."""
+        if acts is not None or self._hooks.on_sent:
+            self._hooks.flush(frames, acts, k, now)
+        elif frames:
+            self._tx.transmit(frames)
+
+    def _check_travel(self, node_indices: list[int]) -> None:
+        if not self._limit_reported and getattr(self.plant, "failed", False):
+            # The mechanism reached the end of its travel (a leg stretched out or folded): on
+            # a real robot a hard stop; the drives fault with the profile's code.
+            self._limit_reported = True
+            for i in node_indices:
+                self.nodes[i].inject_fault(EmcyCode.POSITION_LIMIT, "the mechanism reached the end of its travel")
+
+    # ------------------------------------------------------------------ between SYNCs
+
+    def torque_off_between_syncs(self, now: float) -> None:
+        """Real time: a drive that switched its power stage off since the last SYNC (watchdog,
+        fault, NMT, SDO) stops applying torque now, not at the next SYNC."""
+        if not self.clock.started:
+            return
+        cmd, enabled = self.cmd, self.enabled
+        changed = False
+        for i, node in enumerate(self.nodes):
+            if enabled[i] and not node.torque_enabled:
+                cmd[i] = 0
+                enabled[i] = False
+                changed = True
+        if changed:
+            self.clock.integrate_to(now, cmd, enabled)
+
+    # ------------------------------------------------------------------ the fused feedback
+
+    def _build_plan(self, indices: list[int]) -> None:
+        """The feedback TPDOs of the nodes ``indices`` (those of one SYNC), packed straight into
+        the frames that go out (one ``send_many``), when every one of them has a
+        :attr:`DriveNode.fast_sample`: ``(indices, pack(positions, velocities), messages, the
+        speed [counts/s] from which a node keeps its feedback for after its bookkeeping)``; else
+        ``(indices, None, [], 0.0)``."""
+        plan = (indices, None, [], 0.0)
+        if self.fuse and indices:
+            fast = [self.nodes[i].fast_sample for i in indices]
+            if all(f is not None for f in fast):
+                flags = self._tx.pdo_flags
+                packers, msgs = [], []
+                for i, (cob_id, codec, _) in zip(indices, fast):
+                    buf = bytearray(codec.size)
+                    packers.append((codec.pack_into, buf, i))
+                    msg = can.Message(arbitration_id=cob_id, data=buf, is_extended_id=False,
+                                      is_fd=bool(flags & FLAG_FD), bitrate_switch=bool(flags & FLAG_BRS))
+                    msg.data = buf  # the frame's data is this buffer, repacked at each SYNC
+                    msgs.append(msg)
+                plan = (indices, _packer(packers), msgs, min(f[2] for f in fast))
+        self._plan = plan
+
+
+def _packer(packers: list[tuple[Callable, bytearray, int]]) -> Callable[[list[int], list[int]], None]:
+    """``pack(positions, velocities)``: each ``pack_into(buffer, 0, position, velocity)``; for
+    four drives without the loop (this runs at every SYNC, before the feedback goes out)."""
+    if len(packers) == 4:
+        (a, ba, ia), (b, bb, ib), (c, bc, ic), (d, bd, id_) = packers
+
+        def pack4(pos: list[int], vel: list[int]) -> None:
+            a(ba, 0, pos[ia], vel[ia])
+            b(bb, 0, pos[ib], vel[ib])
+            c(bc, 0, pos[ic], vel[ic])
+            d(bd, 0, pos[id_], vel[id_])
+        return pack4
+
+    def pack(pos: list[int], vel: list[int]) -> None:
+        for f, buf, i in packers:
+            f(buf, 0, pos[i], vel[i])
+    return pack
