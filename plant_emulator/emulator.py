@@ -52,7 +52,7 @@ from typing import Callable, Iterable
 import can
 
 from drivers.cia402.od import DriveDictionary
-from drivers.frame import FLAG_BRS, FLAG_FD, NOT_CANOPEN, message_to_raw, raw_bus
+from drivers.frame import NOT_CANOPEN, message_to_raw, raw_bus
 from drivers.units import nm_to_micro_nm
 from plant_emulator.drive import DriveNode
 from plant_emulator.drive.ratings import rated_dictionary, ratings_of_plant
@@ -60,13 +60,11 @@ from plant_emulator.fault_hooks import FaultHooks
 from plant_emulator.faults import FaultPlan
 from plant_emulator.plant_clock import LockstepClock, RealTimeClock
 from plant_emulator.report import EmulatorReport, EndReport, LatencyHistogram
-from plant_emulator.routing import R_RPDO, R_SYNC, Router
+from plant_emulator.routing import FD_BITS, R_RPDO, R_SYNC, Router
 from plant_emulator.sync_cycle import SyncCycle
 from plant_emulator.transmit import Transmitter
 
 __all__ = ["Emulator", "EmulatorReport", "LatencyHistogram"]
-
-_FD_BITS = FLAG_FD | FLAG_BRS
 
 
 class Emulator:
@@ -126,8 +124,8 @@ class Emulator:
                                 wall=clock, transmitter=self.transmitter, exit=exit, stop=self.request_stop,
                                 wake=self._wake)
         self.sync = SyncCycle(self.nodes, plant, clock=self.plant_clock, wall=clock,
-                              transmitter=self.transmitter, hooks=self.hooks)
-        self.router = Router(self.nodes, self.report_data, self.hooks, on_sync_format=self._sync_format,
+                              transmitter=self.transmitter, hooks=self.hooks, report=self.report_data)
+        self.router = Router(self.nodes, self.report_data, self.hooks, self.transmitter, on_sync_format=self._sync_format,
                              on_sync=self._on_sync, on_change=self._after_frame)
         self.end_report = EndReport(self.report_data, plant=plant, bus=bus, nodes=self.nodes,
                                     faults=self.faults, clock=self.plant_clock, lockstep=lockstep)
@@ -215,7 +213,7 @@ class Emulator:
                             target[1].on_rpdo(target[2], data, now)
                         elif kind == R_SYNC and not data:
                             report.frames_received += 1
-                            if flags & _FD_BITS != tx.pdo_flags:
+                            if flags & FD_BITS != tx.pdo_flags:
                                 self._sync_format(flags)
                             on_sync(target[1], now)
                         else:
@@ -297,10 +295,8 @@ class Emulator:
         """The drives answer in the format of the SYNC: CAN FD (with bit-rate switching) when the
         master sends its SYNC so, as drives on a CAN FD bus are configured to. Only the TPDOs
         change; EMCY, SDO and heartbeats stay classic."""
-        flags = sync_flags & _FD_BITS
-        if flags != self.transmitter.pdo_flags:
-            self.transmitter.pdo_flags = flags
-            self.sync.invalidate_plan()
+        self.transmitter.pdo_flags = sync_flags & FD_BITS
+        self.sync.invalidate_plan()
 
     def _invalidate_sample_plan(self) -> None:
         """A node's early TPDOs changed (PDO mapping, NMT state): rebuild the fused plan."""

@@ -1,7 +1,8 @@
 """How the plant's time moves: one cycle period per SYNC (lock-step) or with the wall clock.
 
 Both clocks answer the same calls at a SYNC, so the SYNC path does not ask which one it has:
-``sample_at(now)`` (integrate up to this SYNC and latch the encoders, the first half of a SYNC),
+``sample_at(now)`` (integrate up to this SYNC and latch the encoders, the first half of a SYNC;
+``sample_now()`` instead where the clock needs no time for it),
 ``sync(cmd, enabled, now)`` (a plant with ``sync`` only: the whole step), ``after_apply()``
 (once the SYNC's commands are applied) and ``prepare`` (None, or what integrates the coming
 period ahead). They also say what time fault injections are scheduled in (``fault_time``).
@@ -46,6 +47,9 @@ class LockstepClock:
         self.powered = False  # start() was called
         #: A plant that can integrate the coming period ahead (called after a SYNC's frames).
         self.prepare = getattr(plant, "prepare", None)
+        #: ``sample_at`` without the time it does not need: the plant's own ``sample`` (one call
+        #: less on the path of every SYNC's feedback).
+        self.sample_now = getattr(plant, "sample", None)
 
     def start(self, now: float) -> None:
         self.t0 = now
@@ -77,6 +81,7 @@ class RealTimeClock:
 
     lockstep = False
     prepare = None
+    sample_now = None  # a sample needs the time: sample_at(now)
 
     def __init__(self, plant, cycle_period_s: float, advance_step_s: float = 0.0):
         if not callable(getattr(plant, "advance", None)):

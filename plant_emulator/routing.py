@@ -11,17 +11,21 @@ from __future__ import annotations
 from typing import Callable
 
 from drivers.cia402 import cob
-from drivers.frame import FLAG_ERROR, FLAG_EXTENDED, NOT_CANOPEN
+from drivers.frame import FLAG_BRS, FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, NOT_CANOPEN
 
 # Kinds of routed identifiers: (R_RPDO, node, channel), (R_SYNC, node indices), (R_NMT,), (R_SDO, node).
 R_RPDO, R_SYNC, R_NMT, R_SDO = range(4)
+#: The bits of a SYNC that choose the TPDOs' format.
+FD_BITS = FLAG_FD | FLAG_BRS
 
 
 class Router:
     """The receive side of the emulator's ``nodes``.
 
-    :param on_sync_format: ``on_sync_format(flags)``: the ``FLAG_*`` bits of any SYNC frame
-        (the drives answer in its format).
+    :param transmitter: the send path, whose TPDO format (:attr:`Transmitter.pdo_flags`)
+        follows the SYNC's.
+    :param on_sync_format: ``on_sync_format(flags)``: a SYNC frame whose FD/BRS bits differ
+        from the TPDOs' format (the drives answer in its format).
     :param on_sync: ``on_sync(node_indices, now)``: an empty SYNC frame for those nodes.
     :param on_change: ``on_change(now)``: after an NMT or SDO frame (what the nodes consume, or
         whether a drive applies torque, may have changed).
@@ -29,11 +33,12 @@ class Router:
         received frames.
     """
 
-    def __init__(self, nodes, report, hooks, *, on_sync_format: Callable[[int], None],
+    def __init__(self, nodes, report, hooks, transmitter, *, on_sync_format: Callable[[int], None],
                  on_sync: Callable[[list[int], float], None], on_change: Callable[[float], None]):
         self.nodes = nodes
         self._report = report
         self._hooks = hooks
+        self._tx = transmitter
         self._on_sync_format = on_sync_format
         self._on_sync = on_sync
         self._on_change = on_change
@@ -80,7 +85,8 @@ class Router:
             route[1].on_rpdo(route[2], data, now)
             return
         if kind == R_SYNC:
-            self._on_sync_format(flags)
+            if flags & FD_BITS != self._tx.pdo_flags:
+                self._on_sync_format(flags)
             if len(data) != 0:
                 # CiA 301: SYNC is empty unless a SYNC counter (0x1019) is configured; this
                 # drive has none.

@@ -43,13 +43,16 @@ class SyncCycle:
     :param hooks: the fault hooks (:class:`~plant_emulator.fault_hooks.FaultHooks`).
     """
 
-    def __init__(self, nodes, plant, *, clock, wall: Callable[[], float], transmitter, hooks):
+    def __init__(self, nodes, plant, *, clock, wall: Callable[[], float], transmitter, hooks, report):
         self.nodes = nodes
         self.plant = plant
         self.clock = clock
         self._wall = wall
         self._tx = transmitter
         self._hooks = hooks
+        self._report = report
+        #: No fault plan acts on a SYNC or what it sends (then no joint is frozen, no power lost).
+        self._sync_plain = hooks.sync_plain
         n = len(nodes)
         #: the command the plant applies (target torque [micro N m]) and whether each drive applies it
         self.cmd = np.zeros(n, np.int64)
@@ -62,14 +65,10 @@ class SyncCycle:
         #: The fused feedback of the last SYNC's nodes (see _build_plan); None: to be built.
         self._plan = None
         self._limit_reported = False
-
-    def run(self, node_indices: list[int], now: float, k: int) -> tuple[float, float]:
-        """SYNC number ``k``, arrived at ``now``, for the nodes ``node_indices``.
-
-        Returns when its feedback was handed to the bus and the time spent in the plant."""
-        if self.split:
-            return self._split(node_indices, now, k)
-        return self._combined(node_indices, now, k)
+        #: ``run(node_indices, now, k) -> (feedback handed to the bus, time in the plant)``: SYNC
+        #: number ``k``, arrived at ``now``, for the nodes ``node_indices``; the order the plant
+        #: allows, chosen once.
+        self.run = self._split if self.split else self._combined
 
     def invalidate_plan(self) -> None:
         """A node's early TPDOs or the TPDOs' frame format changed: rebuild the fused plan."""
@@ -80,25 +79,30 @@ class SyncCycle:
     def _split(self, node_indices: list[int], now: float, k: int) -> tuple[float, float]:
         """Sample, send the feedback, then the drives' bookkeeping and the new commands."""
         wall = self._wall
+        sample_now = self.clock.sample_now
         t_plant = wall()
-        fb = self.clock.sample_at(now)
+        fb = sample_now() if sample_now is not None else self.clock.sample_at(now)
         plant_s = wall() - t_plant
         pos = fb.position_counts.tolist()
         vel = fb.velocity_counts_per_s.tolist()
         fast = self._plan
-        hooks = self._hooks
-        if (hooks.sync_plain and fast is not None and fast[0] is node_indices and fast[1] is not None
-                and -fast[3] < min(vel) and max(vel) < fast[3] and not hooks.frozen and not self._tx.dead):
+        if (self._sync_plain and fast is not None and fast[0] is node_indices and fast[1] is not None
+                and -fast[3] < min(vel) and max(vel) < fast[3]):
             # the common case: every node's feedback packed straight into its frame
             try:
                 fast[1](pos, vel)
             except struct.error:  # beyond i32: the nodes saturate (below)
                 pass
             else:
-                self._tx.send_prepared(fast[2])
+                msgs = fast[2]
+                try:  # Transmitter.send_prepared, inlined: this is the feedback's path
+                    self._tx.bus.send_many(msgs)
+                    self._report.frames_sent += len(msgs)
+                except can.CanError:
+                    self._report.send_failures += len(msgs)
                 t_fed = wall()
                 return t_fed, self._bookkeeping(node_indices, now, k, fb, pos, vel, True, None, None, plant_s)
-        acts = hooks.at_sync(k, now, pos, vel)
+        acts = self._hooks.at_sync(k, now, pos, vel)
         if self._tx.dead:
             return wall(), plant_s  # power loss at this SYNC: the drives say nothing
         if fast is None or fast[0] is not node_indices:

@@ -79,11 +79,3 @@ class Transmitter:
             r.send_failures += len(frames)
             return
         r.frames_sent += len(frames)
-
-    def send_prepared(self, msgs: list[can.Message]) -> None:
-        """Frames built ahead (the fused feedback of a SYNC), in one ``send_many``."""
-        try:
-            self.bus.send_many(msgs)
-            self._report.frames_sent += len(msgs)
-        except can.CanError:
-            self._report.send_failures += len(msgs)
