@@ -23,6 +23,12 @@ class TrafficCounters:
     rpdo_held: int = 0  # SYNCs in operation enabled without a new RPDO: the previous command stayed
     rpdo_overwritten: int = 0  # synchronous RPDOs replaced by a newer one before a SYNC applied them
 
+    def object_value(self, subindex: int) -> int:
+        """The counter 0x2F01:``subindex`` reports (1..7)."""
+        return {1: self.sdo_malformed, 2: self.sdo_aborts_sent, 3: self.rpdo_wrong_length,
+                4: self.pdo_not_operational, 5: self.nmt_wrong_length + self.sync_wrong_length,
+                6: self.rtr, 7: self.ignored_in_stopped}[subindex]
+
     def bad_total(self) -> int:
         return (self.sdo_malformed + self.rpdo_wrong_length + self.pdo_not_operational
                 + self.nmt_wrong_length + self.sync_wrong_length + self.rtr + self.ignored_in_stopped)
