@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from edcal.cli import main
@@ -11,8 +13,6 @@ def test_emulate_without_lockstep_runs_in_real_time(capsys, tmp_path):
     out = tmp_path / "r.json"
     assert main(["emulate", "--interface", "virtual", "--channel", "rt0", "--plant", "bench",
                  "--duration", "0.2", "--busy-poll-us", "0", "--quiet", "--json", str(out)]) == 0
-    import json
-
     report = json.loads(out.read_text())
     assert report["mode"] == "real time" and report["stop_reason"] == "duration reached"
     assert set(report["timing"]) == {"sync_interval", "feedback", "processing", "bookkeeping", "plant", "own"}
@@ -47,8 +47,6 @@ def test_emulate_runs_for_a_duration_and_reports(capsys, tmp_path):
                  "--duration", "0.3", "--quiet", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "emulator stopped (duration reached)" in text and "node 4:" in text
-    import json
-
     report = json.loads(out.read_text())
     assert [n["node_id"] for n in report["nodes"]] == [1, 2, 3, 4]
     assert all(n["boots"] == 1 for n in report["nodes"])
@@ -57,7 +55,5 @@ def test_emulate_runs_for_a_duration_and_reports(capsys, tmp_path):
 def test_scan_with_nobody_on_the_bus(capsys):
     assert main(["scan", "--interface", "virtual", "--channel", "empty1", "--timeout", "0.2",
                  "--sdo-timeout", "0.1", "--nodes", "1,2", "--json"]) == 1
-    import json
-
     result = json.loads(capsys.readouterr().out)
     assert [n["answered"] for n in result["nodes"]] == [False, False] and result["all_match"] is False

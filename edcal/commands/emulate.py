@@ -1,8 +1,14 @@
-"""``edcal emulate``: four emulated CiA 402 drives and the robot plant on a CAN bus."""
+"""``edcal emulate``: four emulated CiA 402 drives and the robot plant on a CAN bus.
+
+The command parses its arguments into :class:`plant_emulator.assembly.EmulatorOptions`, lets
+:func:`plant_emulator.assembly.build` assemble the emulator, and runs it: progress and the end
+report on the terminal, SIGINT/SIGTERM to stop.
+"""
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -11,18 +17,16 @@ import sys
 import textwrap
 from pathlib import Path
 
+from drivers.bus_budget import CycleConfig, plan_cycle
+from drivers.cia402.master import open_bus
+from edcal.commands.bus_budget import parse_bitrate
+from plant_emulator.assembly import LOCKSTEP_BUSY_POLL_US, EmulatorOptions, build
+from plant_emulator.bus_timing.medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE
+from plant_emulator.faults import GRAMMAR
 from user_errors import UserError
-
-#: Default busy polling after each frame in lock-step [us]: a lock-step master answers within
-#: tens of microseconds, and waking a sleeping process costs 10-76 us on these machines.
-LOCKSTEP_BUSY_POLL_US = 2000.0
 
 
 def register(subparsers) -> None:
-    from plant_emulator.bus_timing.medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE
-    from edcal.commands.bus_budget import parse_bitrate
-    from plant_emulator.faults import GRAMMAR
-
     p = subparsers.add_parser(
         "emulate", help="emulate the four CiA 402 drives and the robot on a CAN bus",
         description=textwrap.fill(
@@ -103,47 +107,10 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescription
         return super()._get_help_string(action)
 
 
-def _build_plant(args: argparse.Namespace, n: int):
-    period = args.cycle_period_us * 1e-6
-    if args.plant == "bench":
-        from plant_emulator.drive.bench_plant import BenchPlant
-
-        return BenchPlant(period, n=n)
-    if n != 4:
-        raise UserError(f"--nodes: the robot plant has 4 joints, got {n} node ids; use --plant bench")
-    try:
-        from plant_emulator.plant import build_plant
-    except ImportError as exc:
-        raise UserError(f"the robot plant is not available ({exc}); use --plant bench") from exc
-    if args.robot is not None and not Path(args.robot).is_file():
-        raise UserError(f"--robot {args.robot}: no such file")
-    return build_plant(args.robot, args.scenario, period, substeps=args.substeps)
-
-
-def _bus_timing(args: argparse.Namespace):
-    """The modelled bus's bit timing, or None without ``--bus-timing`` (checked before anything opens)."""
-    from drivers.can_frames import BitTiming
-
-    if not args.bus_timing:
-        return None
-    if args.lockstep:
-        raise UserError("--bus-timing needs real time: in lock-step mode the plant's time moves per SYNC and "
-                        "no frame takes time; drop --lockstep (and run the controller without it)")
-    for name in ("host_queue", "node_queue"):
-        if getattr(args, name) < 1:
-            raise UserError(f"--{name.replace('_', '-')} must be at least 1 frame, got {getattr(args, name)}")
-    try:
-        return BitTiming(args.bitrate, args.data_bitrate)
-    except ValueError as exc:
-        raise UserError(f"--bitrate/--data-bitrate: {exc}") from None
-
-
 def _cycle_wire_text(timing, node_ids: list[int], period_us: int) -> str:
     """What one SYNC cycle of these drives takes on the modelled wire, next to the period: in
     classic frames and, with a data bit rate, in CAN FD frames with bit-rate switching (the
     master's frames decide which; the drives answer in the format of its SYNC)."""
-    from drivers.bus_budget import CycleConfig, plan_cycle
-
     formats = [("classic frames", False)] + ([("CAN FD frames with BRS", True)] if timing.data_bitrate else [])
     parts = []
     for label, fd in formats:
@@ -163,51 +130,37 @@ def _pin(cpu: int) -> None:
     os.sched_setaffinity(0, {cpu})
 
 
-def run(args: argparse.Namespace) -> int:
-    from drivers.cia402.master import open_bus
-    from plant_emulator.emulator import Emulator
-    from plant_emulator.faults import FaultPlan
+def _options(args: argparse.Namespace) -> EmulatorOptions:
+    try:
+        node_ids = tuple(int(x, 0) for x in args.nodes.split(",") if x.strip())
+    except ValueError:
+        raise UserError(f"--nodes must be comma-separated node ids such as 1,2,3,4, got '{args.nodes}'") from None
+    return EmulatorOptions(
+        node_ids=node_ids, lockstep=bool(args.lockstep), plant=args.plant, scenario=args.scenario,
+        robot=args.robot, cycle_period_us=args.cycle_period_us, substeps=args.substeps,
+        busy_poll_us=args.busy_poll_us, inject=tuple(args.inject), seed=args.seed, bus_timing=args.bus_timing,
+        bitrate=args.bitrate, data_bitrate=args.data_bitrate, host_queue=args.host_queue,
+        node_queue=args.node_queue)
 
-    if args.cycle_period_us <= 0:
-        raise UserError(f"--cycle-period-us must be > 0, got {args.cycle_period_us}")
-    if args.substeps < 1:
-        raise UserError(f"--substeps must be >= 1, got {args.substeps}")
+
+def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise UserError(f"--duration must be > 0 seconds, got {args.duration}")
     if args.busy_poll_us is not None and not math.isfinite(args.busy_poll_us):
         raise UserError("--busy-poll-us must be a number of microseconds (negative: always)")
-    try:
-        node_ids = [int(x, 0) for x in args.nodes.split(",") if x.strip()]
-    except ValueError:
-        raise UserError(f"--nodes must be comma-separated node ids such as 1,2,3,4, got '{args.nodes}'") from None
-    if not node_ids or any(not 1 <= n <= 127 for n in node_ids):
-        raise UserError(f"--nodes: CANopen node ids are 1..127, got '{args.nodes}'")
-    if len(set(node_ids)) != len(node_ids):
-        raise UserError(f"--nodes: each node id once, got '{args.nodes}'")
-    plan = FaultPlan.parse(args.inject, seed=args.seed, node_ids=node_ids)
-    timing = _bus_timing(args)
+    options = _options(args)
+    options.check()  # before the process is pinned
     if args.cpu is not None:
         _pin(args.cpu)
-    lockstep = bool(args.lockstep)
-    busy_us = args.busy_poll_us if args.busy_poll_us is not None else (LOCKSTEP_BUSY_POLL_US if lockstep else -1.0)
-    plant = _build_plant(args, len(node_ids))
+    lockstep = options.lockstep
     # SocketCAN delivers CAN FD frames only to sockets that ask for them; a master may send its
     # SYNC and RPDOs as FD frames (edcal run --fd), and the drives answer in kind.
-    bus = open_bus(args.interface, args.channel, **({"fd": True} if args.interface == "socketcan" else {}))
-    if timing is not None:
-        from plant_emulator.bus_timing.timed_bus import TimedBus
-
-        bus = TimedBus(bus, timing, host_queue=args.host_queue, node_queue=args.node_queue)
+    setup = build(options, lambda: open_bus(args.interface, args.channel,
+                                            **({"fd": True} if args.interface == "socketcan" else {})))
+    emulator, bus, plan, timing = setup.emulator, setup.bus, setup.plan, setup.timing
+    node_ids = list(options.node_ids)
     mode = "lock-step" if lockstep else "real time"
     try:
-        try:
-            emulator = Emulator(bus, plant, node_ids=node_ids, lockstep=lockstep,
-                                cycle_period_s=args.cycle_period_us * 1e-6,
-                                advance_step_s=(args.cycle_period_us * 1e-6 / args.substeps
-                                                if args.plant == "robot" else None),
-                                busy_poll_s=busy_us * 1e-6 if busy_us >= 0 else -1.0, faults=plan)
-        except ValueError as exc:
-            raise UserError(str(exc)) from exc
         previous = {}
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda s, f: emulator.request_stop(signal.Signals(s).name))
@@ -229,8 +182,6 @@ def run(args: argparse.Namespace) -> int:
             # Real time: the garbage collector out of the SYNC path, as in the controller (a
             # collection stalls the answer by hundreds of microseconds; reference counting
             # frees what the cyclic path allocates).
-            import gc
-
             if not lockstep:
                 gc.collect()
                 gc.freeze()
