@@ -88,10 +88,6 @@ class Emulator:
                  recv_timeout_s: float = 0.02, busy_poll_s: float = 0.0,
                  cycle_period_s: float | None = None, faults: FaultPlan | None = None,
                  exit: Callable[[int], None] = os._exit, advance_step_s: float | None = None):
-        if not lockstep and not callable(getattr(plant, "advance", None)):
-            raise ValueError(
-                f"real-time mode needs a plant with advance(elapsed_s) and sync(..., elapsed_s); "
-                f"{type(plant).__name__} has no advance(): run it in lock-step mode")
         self.bus = bus
         self.plant = plant
         self.clock = clock
@@ -116,10 +112,8 @@ class Emulator:
         if advance_step_s is not None and not 0.0 < advance_step_s <= self.cycle_period_s:
             raise ValueError(f"advance_step_s must be in (0, cycle period {self.cycle_period_s * 1e6:g} us], "
                              f"got {advance_step_s * 1e6:g} us")
-        if lockstep:
-            self.plant_clock = LockstepClock(plant)
-        else:
-            self.plant_clock = RealTimeClock(plant, self.cycle_period_s, float(advance_step_s or 0.0))
+        self.plant_clock = (LockstepClock(plant) if lockstep
+                            else RealTimeClock(plant, self.cycle_period_s, float(advance_step_s or 0.0)))
         self.hooks = FaultHooks(self.faults, nodes=self.nodes, report=self.report_data, clock=self.plant_clock,
                                 wall=clock, transmitter=self.transmitter, exit=exit, stop=self.request_stop,
                                 wake=self._wake)
@@ -312,7 +306,8 @@ class Emulator:
         done = self.clock()
         # Statistics and checks after the frames are out: none of this is on the SYNC's path.
         if not self._period_checked:
-            self._check_period()
+            self._period_checked = True
+            self.end_report.check_period(int(self.nodes[0].read(0x1006)), self.cycle_period_s)
         self.timing.note(now, t_fed, done, plant_s)
         if k >= self._max_syncs:
             self.request_stop(f"{k} SYNC served")
@@ -322,18 +317,3 @@ class Emulator:
             self._next_poll = done
             if done < self._next_service:
                 self._next_service = done
-
-    def _check_period(self) -> None:
-        self._period_checked = True
-        plant_period = getattr(self.plant, "cycle_period_s", None) or self.cycle_period_s
-        od_period_us = int(self.nodes[0].read(0x1006))
-        if od_period_us and abs(od_period_us * 1e-6 - plant_period) > 1e-9:
-            if self.lockstep:
-                self.report_data.warnings.append(
-                    f"the master set the cycle period 0x1006 to {od_period_us} us but the plant integrates "
-                    f"{plant_period * 1e6:.0f} us per SYNC: plant time is not bus time")
-            else:
-                self.report_data.warnings.append(
-                    f"the master set the cycle period 0x1006 to {od_period_us} us but the emulator was "
-                    f"started for {plant_period * 1e6:.0f} us (its between-SYNC integration and "
-                    f"timer granularity follow that)")

@@ -230,6 +230,22 @@ class EndReport:
         r.wall_since_first_sync_s = (now - clock.first_sync) if clock.started else 0.0
         return r
 
+    def check_period(self, od_period_us: int, cycle_period_s: float) -> None:
+        """At the first SYNC: warn when the master's cycle period 0x1006 is not the one the
+        plant integrates (lock-step) or the emulator runs its clock for (real time)."""
+        plant_period = getattr(self._plant, "cycle_period_s", None) or cycle_period_s
+        if not od_period_us or abs(od_period_us * 1e-6 - plant_period) <= 1e-9:
+            return
+        if self._lockstep:
+            self.data.warnings.append(
+                f"the master set the cycle period 0x1006 to {od_period_us} us but the plant integrates "
+                f"{plant_period * 1e6:.0f} us per SYNC: plant time is not bus time")
+        else:
+            self.data.warnings.append(
+                f"the master set the cycle period 0x1006 to {od_period_us} us but the emulator was "
+                f"started for {plant_period * 1e6:.0f} us (its between-SYNC integration and "
+                f"timer granularity follow that)")
+
     def final(self, now: float, stop_reason: str) -> EmulatorReport:
         r = self.progress(now)
         if self._lockstep:

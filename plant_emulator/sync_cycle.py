@@ -29,8 +29,8 @@ import can
 import numpy as np
 
 from drivers.cia402.emcy import EmcyCode
-from drivers.frame import FLAG_BRS, FLAG_FD
 from plant_emulator.faults import SyncActions
+from plant_emulator.fused_feedback import fused_plan
 from plant_emulator.transmit import Frames
 
 
@@ -224,45 +224,7 @@ class SyncCycle:
         if changed:
             self.clock.integrate_to(now, cmd, enabled)
 
-    # ------------------------------------------------------------------ the fused feedback
-
     def _build_plan(self, indices: list[int]) -> None:
-        """The feedback TPDOs of the nodes ``indices`` (those of one SYNC), packed straight into
-        the frames that go out (one ``send_many``), when every one of them has a
-        :attr:`DriveNode.fast_sample`: ``(indices, pack(positions, velocities), messages, the
-        speed [counts/s] from which a node keeps its feedback for after its bookkeeping)``; else
-        ``(indices, None, [], 0.0)``."""
-        plan = (indices, None, [], 0.0)
-        if self.fuse and indices:
-            fast = [self.nodes[i].fast_sample for i in indices]
-            if all(f is not None for f in fast):
-                flags = self._tx.pdo_flags
-                packers, msgs = [], []
-                for i, (cob_id, codec, _) in zip(indices, fast):
-                    buf = bytearray(codec.size)
-                    packers.append((codec.pack_into, buf, i))
-                    msg = can.Message(arbitration_id=cob_id, data=buf, is_extended_id=False,
-                                      is_fd=bool(flags & FLAG_FD), bitrate_switch=bool(flags & FLAG_BRS))
-                    msg.data = buf  # the frame's data is this buffer, repacked at each SYNC
-                    msgs.append(msg)
-                plan = (indices, _packer(packers), msgs, min(f[2] for f in fast))
-        self._plan = plan
-
-
-def _packer(packers: list[tuple[Callable, bytearray, int]]) -> Callable[[list[int], list[int]], None]:
-    """``pack(positions, velocities)``: each ``pack_into(buffer, 0, position, velocity)``; for
-    four drives without the loop (this runs at every SYNC, before the feedback goes out)."""
-    if len(packers) == 4:
-        (a, ba, ia), (b, bb, ib), (c, bc, ic), (d, bd, id_) = packers
-
-        def pack4(pos: list[int], vel: list[int]) -> None:
-            a(ba, 0, pos[ia], vel[ia])
-            b(bb, 0, pos[ib], vel[ib])
-            c(bc, 0, pos[ic], vel[ic])
-            d(bd, 0, pos[id_], vel[id_])
-        return pack4
-
-    def pack(pos: list[int], vel: list[int]) -> None:
-        for f, buf, i in packers:
-            f(buf, 0, pos[i], vel[i])
-    return pack
+        """The fused feedback of the nodes ``indices`` for the next SYNC (see
+        :func:`~plant_emulator.fused_feedback.fused_plan`)."""
+        self._plan = fused_plan(self.nodes, indices, self._tx.pdo_flags) if self.fuse else (indices, None, [], 0.0)
