@@ -47,7 +47,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import can  # noqa: E402
 import numpy as np  # noqa: E402
+
+from drivers.cia402 import sdo  # noqa: E402
+from drivers.cia402.master import Cia402Master  # noqa: E402
+from drivers.cia402.setup import DriveSetup  # noqa: E402
+from plant_emulator.emulator import Emulator  # noqa: E402
+from plant_emulator.plant import build_plant  # noqa: E402
 
 CPUS = sorted(os.sched_getaffinity(0))
 #: The emulator's timing histograms of a SYNC (EmulatorReport.timing), in print order.
@@ -81,12 +88,6 @@ def percentiles_us(samples_s) -> dict:
 
 
 def in_process(cycles: int) -> dict:
-    import can
-
-    from drivers.cia402 import sdo
-    from plant_emulator.emulator import Emulator
-    from plant_emulator.plant import build_plant
-
     channel = "b" + uuid.uuid4().hex[:8]
     plant = build_plant(None, "nominal", 1e-4)
     with can.Bus(interface="uvcan", channel=channel) as emu_bus, can.Bus(interface="uvcan", channel=channel) as peer:
@@ -152,10 +153,6 @@ def _emulator_report(report_path: Path, err: str, out: dict) -> dict | None:
 
 
 def two_processes(cycles: int) -> dict:
-    import can
-
-    from drivers.cia402.master import Cia402Master
-
     channel = "b" + uuid.uuid4().hex[:8]
     report_path = Path(tempfile.mkdtemp()) / "emulator.json"
     two_cpus = len(CPUS) >= 2
@@ -225,11 +222,6 @@ def two_processes(cycles: int) -> dict:
 def real_time(cycles: int, rate_hz: float) -> dict:
     """The emulator in real time (robot plant, spinning) and a master paced at ``rate_hz``:
     SYNC at each period start, wait for the 4 TPDO2 until 80 % of the period, 4 RPDO1."""
-    import can
-
-    from drivers.cia402.master import Cia402Master
-    from drivers.cia402.setup import DriveSetup
-
     channel = "b" + uuid.uuid4().hex[:8]
     report_path = Path(tempfile.mkdtemp()) / "emulator.json"
     two_cpus = len(CPUS) >= 2
