@@ -119,6 +119,7 @@ class Emulator:
                                 wake=self._wake)
         self.sync = SyncCycle(self.nodes, plant, clock=self.plant_clock, wall=clock,
                               transmitter=self.transmitter, hooks=self.hooks, report=self.report_data)
+        self._run_sync = self.sync.run
         self.router = Router(self.nodes, self.report_data, self.hooks, self.transmitter, on_sync_format=self._sync_format,
                              on_sync=self._on_sync, on_change=self._after_frame)
         self.end_report = EndReport(self.report_data, plant=plant, bus=bus, nodes=self.nodes,
@@ -302,7 +303,7 @@ class Emulator:
         r = self.report_data
         r.syncs += 1
         k = r.syncs
-        t_fed, plant_s = self.sync.run(node_indices, now, k)
+        t_fed, plant_s = self._run_sync(node_indices, now, k)
         done = self.clock()
         # Statistics and checks after the frames are out: none of this is on the SYNC's path.
         if not self._period_checked:

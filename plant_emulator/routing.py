@@ -38,6 +38,7 @@ class Router:
         self.nodes = nodes
         self._report = report
         self._hooks = hooks
+        self._rx_plain = hooks.rx_plain  # no plan drops received frames
         self._tx = transmitter
         self._on_sync_format = on_sync_format
         self._on_sync = on_sync
@@ -70,8 +71,7 @@ class Router:
         """Route one received frame, counted in the report."""
         r = self._report
         r.frames_received += 1
-        hooks = self._hooks
-        if not hooks.rx_plain and hooks.drop_received(cob_id, now):
+        if not self._rx_plain and self._hooks.drop_received(cob_id, now):
             return
         if flags & NOT_CANOPEN:
             self._dispatch_special(cob_id, flags, now)

@@ -51,6 +51,9 @@ class SyncCycle:
         self._tx = transmitter
         self._hooks = hooks
         self._report = report
+        # bound once: the feedback's path looks nothing up it does not have to
+        self._send_many = transmitter.bus.send_many
+        self._sample_now = clock.sample_now
         #: No fault plan acts on a SYNC or what it sends (then no joint is frozen, no power lost).
         self._sync_plain = hooks.sync_plain
         n = len(nodes)
@@ -79,7 +82,7 @@ class SyncCycle:
     def _split(self, node_indices: list[int], now: float, k: int) -> tuple[float, float]:
         """Sample, send the feedback, then the drives' bookkeeping and the new commands."""
         wall = self._wall
-        sample_now = self.clock.sample_now
+        sample_now = self._sample_now
         t_plant = wall()
         fb = sample_now() if sample_now is not None else self.clock.sample_at(now)
         plant_s = wall() - t_plant
@@ -95,8 +98,8 @@ class SyncCycle:
                 pass
             else:
                 msgs = fast[2]
-                try:  # Transmitter.send_prepared, inlined: this is the feedback's path
-                    self._tx.bus.send_many(msgs)
+                try:  # the prepared frames straight to the bus: this is the feedback's path
+                    self._send_many(msgs)
                     self._report.frames_sent += len(msgs)
                 except can.CanError:
                     self._report.send_failures += len(msgs)
