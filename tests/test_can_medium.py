@@ -1,4 +1,4 @@
-"""The modelled CAN wire (drivers.can_medium): wire times, one frame at a time, arbitration by
+"""The modelled CAN wire (plant_emulator.bus_timing.medium): wire times, one frame at a time, arbitration by
 identifier, first in first out per transmitter, full queues dropping, against hand-computed
 frame times (worst-case stuffing, kernel can/length.h: SYNC 55 bits, a 6-byte RPDO1 115 bits, an
 8-byte TPDO2 135 bits, each with its 3-bit intermission)."""
@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 
 from drivers.can_frames import BitTiming, frame_time_s
-from drivers.can_medium import CanMedium, arbitration_key
+from plant_emulator.bus_timing.medium import CanMedium, arbitration_key
 from drivers.frame import FLAG_BRS, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
 
 US = 1e-6
@@ -114,7 +114,7 @@ def test_arbitration_order_of_the_identifier_field():
 
 def test_a_10_khz_cycle_does_not_fit_1_mbit_the_host_starves_the_drives_and_queues_overflow():
     """SYNC + 4 RPDO1 from the host every 100 us, each drive answering a SYNC with a TPDO2:
-    1055 us of wire per 100 us period (DESIGN section 4). The host's identifiers (0x080,
+    1055 us of wire per 100 us period (docs/deployment.md, section 2). The host's identifiers (0x080,
     0x201..) are all lower than the TPDO2s' (0x281..), and its queue never empties: no
     feedback ever crosses the wire."""
     m = CanMedium(ONE_MBIT, queue_limits={"host": 10})
