@@ -18,7 +18,7 @@ import textwrap
 from pathlib import Path
 
 from drivers.bus_budget import CycleConfig, plan_cycle
-from drivers.cia402.master import open_bus
+from drivers.cia402.bus import open_bus
 from edcal.commands.bus_budget import parse_bitrate
 from plant_emulator.assembly import LOCKSTEP_BUSY_POLL_US, EmulatorOptions, build
 from plant_emulator.bus_timing.medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE
