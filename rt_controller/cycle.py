@@ -127,24 +127,27 @@ class FeedbackCounters:
 class CycleStep:
     """Runs one cycle of a phase on ``hw`` and applies the safety policy.
 
-    :meth:`bind` a phase, then :meth:`run` each cycle; ``t_feedback``, ``t_computed`` and
-    ``t_commanded`` are the clock's readings of the cycle just run (feedback complete, command
-    computed, command sent), for whoever keeps time.
+    :meth:`bind` a phase, then :meth:`run` each cycle. With ``timed``, ``t_feedback``,
+    ``t_computed`` and ``t_commanded`` are the clock's readings of the cycle just run (feedback
+    complete, command computed, command sent), for whoever keeps time.
     """
 
-    def __init__(self, hw: HardwareInterface, limits: SafetyLimits, clock_ns: Callable[[], int], counters: FeedbackCounters):
+    def __init__(self, hw: HardwareInterface, limits: SafetyLimits, clock_ns: Callable[[], int], counters: FeedbackCounters,
+                 timed: bool = True):
         self.hw = hw
         self.limits = limits
         self.clock_ns = clock_ns
         self.counters = counters
+        self.timed = timed
         self._consecutive_missing = 0
-        self._q_last = np.zeros(4)
-        self._q_dot_last = np.zeros(4)
+        # The last complete feedback: the hardware's own arrays, which keep their values when
+        # a read raises FeedbackMissing (the hardware contract), so nothing is copied per cycle.
+        self._q_last = self._q_dot_last = None
         self._q_pred = np.zeros(4)
         self._q_dot_pred = np.zeros(4)
         self._t_last_ns = 0
-        self._have_last = False
-        self._held = np.zeros(4)  # the last command sent
+        self._sent = np.zeros(4)  # the command sent last cycle (an array not written until then)
+        self._held = np.zeros(4)  # the command held while the feedback is missing
         self.t_feedback = self.t_computed = self.t_commanded = 0
         self.phase: Phase | None = None
 
@@ -155,67 +158,71 @@ class CycleStep:
         self._torque = ctrl.torque
         self._records = ctrl.records
         self._metrics = ctrl.metrics if phase.metrics is None else phase.metrics
+        self._scale_of = phase.torque_scale
+        self._diverged_rad = self.limits.diverged_joint_error_rad
 
     def run(self, k: int, ri: int, t_sync: int) -> Stop | None:
         """Cycle ``k`` of the bound phase, its telemetry in row ``ri``, started at ``t_sync``
         [ns of the clock]. Returns None to go on, or why the run ends."""
-        clock = self.clock_ns
         ctrl = self._ctrl
-        counters = self.counters
         holding = False
         try:
             q, q_dot = self.hw.read()
             if self._consecutive_missing:
                 ctrl.hold_adaptation(False)
                 self._consecutive_missing = 0
-            self._q_last[:] = q
-            self._q_dot_last[:] = q_dot
+            self._q_last, self._q_dot_last = q, q_dot
             self._t_last_ns = t_sync
-            self._have_last = True
         except FeedbackMissing:
+            counters = self.counters
             counters.feedback_missing += 1
             missing = self._consecutive_missing = self._consecutive_missing + 1
             if missing > counters.max_consecutive_missing:
                 counters.max_consecutive_missing = missing
             if missing >= self.limits.max_missing_feedback:
                 return Stop(StopCondition.FEEDBACK_MISSING, f"feedback missing for {missing} cycles in a row", cycle_ran=False)
-            if self._have_last:
+            if self._q_last is not None:
                 predict_joints(self._q_last, self._q_dot_last, (t_sync - self._t_last_ns) * 1e-9, self._q_pred, self._q_dot_pred)
                 q, q_dot = self._q_pred, self._q_dot_pred
             else:
                 q, q_dot = self.hw.held()
             holding = missing > self.limits.predicted_cycles
+            if missing == self.limits.predicted_cycles + 1:
+                self._held[:] = self._sent  # release from the last command actually sent
             ctrl.hold_adaptation(True)
         except HardwareError as exc:
             return Stop(StopCondition.HARDWARE_ERROR, str(exc), exc, cycle_ran=False)
-        self.t_feedback = clock()
+        timed = self.timed
+        if timed:
+            self.t_feedback = self.clock_ns()
         torque = self._torque
         status = ctrl.update(k, q, q_dot, ri)
-        scale_of = self.phase.torque_scale
+        scale_of = self._scale_of
         if scale_of is not None:
             scale_torque(torque, scale_of(k))
-        held = self._held
         if holding:
             # no feedback for a while: release the last command, do not drive on guesses
+            held = self._held
             held *= self.limits.hold_decay
             torque[:] = held
             self._records[ri]["torque"] = held
             if status == laws.STEP_FOLLOWING_ERROR:
                 status = laws.STEP_OK  # judged on a guess: wait for real feedback
-        else:
-            held[:] = torque
-        self.t_computed = clock()
+        if timed:
+            self.t_computed = self.clock_ns()
         try:
             self.hw.write(torque)
         except HardwareError as exc:
             return Stop(StopCondition.HARDWARE_ERROR, str(exc), exc)
-        self.t_commanded = clock()
+        self._sent = torque
+        if timed:
+            self.t_commanded = self.clock_ns()
         metrics = self._metrics
         ctrl.post(ri, metrics)
         if status == laws.STEP_OK:
             pass
         elif status == laws.STEP_BAD_FEEDBACK:
-            counters.bad_feedback += 1
+            self.counters.bad_feedback += 1
         elif status == laws.STEP_BAD_COMMAND:
             return Stop(StopCondition.NON_FINITE_COMMAND, "the control law produced a non-finite torque")
         elif status == laws.STEP_FOLLOWING_ERROR:  # only a control law (with a config) says this
@@ -224,7 +231,7 @@ class CycleStep:
             return Stop(StopCondition.FOLLOWING_ERROR,
                         f"following error: joint {j + 1} is {abs(e[j]):.4f} rad from its desired position "
                         f"(limit {ctrl.config.following_error} rad) at cycle {k} of the {self.phase.name} phase")
-        if metrics[M_MAX_ABS_E] > self.limits.diverged_joint_error_rad:
+        if metrics[M_MAX_ABS_E] > self._diverged_rad:
             return Stop(StopCondition.DIVERGED,
                         f"diverged: a joint error exceeded {self.limits.diverged_joint_error_rad} rad "
                         f"at cycle {k} of the {self.phase.name} phase")

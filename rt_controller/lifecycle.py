@@ -33,6 +33,7 @@ import signal
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
+from typing import Callable
 
 import numpy as np
 
@@ -108,6 +109,7 @@ class RunLifecycle:
                                 limits=options.limits(), on_cycle=on_cycle, warn=warn)
         self.report = LifecycleReport()
         self._stop_reason: str | None = None
+        self._activated = False
 
     # -- stop requests -----------------------------------------------------------------
     def request_stop(self, reason: str) -> None:
@@ -200,44 +202,35 @@ class RunLifecycle:
 
     # -- a tracking run ------------------------------------------------------------------------
     def run(self) -> LifecycleReport:
+        return self._guarded(self._track)
+
+    def _track(self) -> None:
         o = self.options
         rep = self.report
         hw = self.hw
         ctrl = self.controller
-        activated = False
-        with self._signals():
-            try:
-                if not self._configure():
-                    return rep
-                q, _ = hw.read()  # one cycle with the drives disabled: where does the robot stand?
-                approach = self._plan_approach(q.copy())
-                self._warm_up(ctrl, *([approach] if approach is not None else []))
-                if o.realtime and o.idle_warmup_s > 0:
-                    self._idle_warmup()
-                t = time.perf_counter()
-                hw.activate()
-                activated = True
-                rep.phase_wall_s["activate"] = time.perf_counter() - t
-                if o.realtime:
-                    hw.enter_cyclic(self._cyclic_deadline_s)
-                phases = []
-                if approach is not None:
-                    phases.append(Phase("approach", approach, approach.trajectory.n_samples, metrics=np.zeros_like(ctrl.metrics)))
-                phases.append(Phase("track", ctrl, ctrl.trajectory.n_samples))
-                t = time.perf_counter()
-                result = self.loop.run(phases)
-                rep.track_wall_s = time.perf_counter() - t
-                rep.add(result)
-                rep.stop_reason = result.stop_reason
-                if result.stop is None or result.stop.controlled:
-                    self._ramp(result.phase_cycles.get("track", 0))
-                return rep
-            except HardwareError as exc:
-                rep.errors.append(str(exc))
-                rep.stop_reason = str(exc)
-                return rep
-            finally:
-                self._deactivate(activated)
+        q, _ = hw.read()  # one cycle with the drives disabled: where does the robot stand?
+        approach = self._plan_approach(q.copy())
+        self._warm_up(ctrl, *([approach] if approach is not None else []))
+        if o.realtime and o.idle_warmup_s > 0:
+            self._idle_warmup()
+        t = time.perf_counter()
+        hw.activate()
+        self._activated = True
+        rep.phase_wall_s["activate"] = time.perf_counter() - t
+        if o.realtime:
+            hw.enter_cyclic(self._cyclic_deadline_s)
+        phases = []
+        if approach is not None:
+            phases.append(Phase("approach", approach, approach.trajectory.n_samples, metrics=np.zeros_like(ctrl.metrics)))
+        phases.append(Phase("track", ctrl, ctrl.trajectory.n_samples))
+        t = time.perf_counter()
+        result = self.loop.run(phases)
+        rep.track_wall_s = time.perf_counter() - t
+        rep.add(result)
+        rep.stop_reason = result.stop_reason
+        if result.stop is None or result.stop.controlled:
+            self._ramp(result.phase_cycles.get("track", 0))
 
     def _ramp(self, k_now: int) -> None:
         """Controlled stop: hold where the desired trajectory is now, at rest, and ramp down."""
@@ -252,25 +245,32 @@ class RunLifecycle:
     def watch(self, n_cycles: int) -> LifecycleReport:
         """Commissioning: ``controller`` (a pose monitor, which commands nothing) runs for
         ``n_cycles`` or until stopped; the drives are never activated."""
-        rep = self.report
-        hw = self.hw
+        return self._guarded(lambda: self._monitor(n_cycles))
+
+    def _monitor(self, n_cycles: int) -> None:
         monitor = self.controller
+        self._warm_up(monitor)
+        # a first sample with the slow deadline: the loop starts from a complete feedback
+        q, _ = self.hw.read()
+        monitor.start_from(q)
+        self.hw.enter_cyclic(self._cyclic_deadline_s)
+        result = self.loop.run([Phase("monitor", monitor, n_cycles)])
+        self.report.add(result)
+        self.report.stop_reason = result.stop_reason
+
+    # -- what every run does around its body -------------------------------------------------
+    def _guarded(self, body: Callable[[], None]) -> LifecycleReport:
+        """Signals handled, the hardware configured, ``body`` run, and the hardware deactivated
+        whatever happened; a hardware error ends the run with its reason."""
+        rep = self.report
+        self._activated = False
         with self._signals():
             try:
-                if not self._configure():
-                    return rep
-                self._warm_up(monitor)
-                # a first sample with the slow deadline: the loop starts from a complete feedback
-                q, _ = hw.read()
-                monitor.start_from(q)
-                hw.enter_cyclic(self._cyclic_deadline_s)
-                result = self.loop.run([Phase("monitor", monitor, n_cycles)])
-                rep.add(result)
-                rep.stop_reason = result.stop_reason
-                return rep
+                if self._configure():
+                    body()
             except HardwareError as exc:
                 rep.errors.append(str(exc))
                 rep.stop_reason = str(exc)
-                return rep
             finally:
-                self._deactivate(False)
+                self._deactivate(self._activated)
+        return rep

@@ -14,8 +14,11 @@ and the in-process simulation; they differ only in their pacing.
   bus the emulator's time moves one period per SYNC, in process the plant's does: the run is
   deterministic and as fast as the machine allows.
 
-Every cycle is accounted for (:class:`CycleStats`); each cycle's telemetry row is
-``controller.records[cycle % len(records)]`` and ``on_cycle(cycle, row)`` is told which.
+Each cycle's telemetry row is ``controller.records[cycle % len(records)]`` and
+``on_cycle(cycle, row)`` is told which. In real time every cycle is accounted for against its
+deadline (:class:`CycleStats`: period, compute, SYNC -> feedback, SYNC -> command, busy time,
+misses, overruns, also stamped into the row); in lock-step there is no schedule to account
+against, and the loop only counts.
 """
 
 from __future__ import annotations
@@ -26,31 +29,30 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from numba import njit
-
 from rt_controller.cycle import CycleStep, FeedbackCounters, Phase, SafetyLimits, Stop, StopCondition, warm_up_step_kernels
 from rt_controller.hardware.base import HardwareInterface
-from rt_controller.telemetry.record import empty_records
 
 POLICIES = ("skip", "catch_up")
 
 
-@njit(cache=True)
-def stamp_timing(records, ri, cycle, time_s, period_us, compute_us, latency_us):
-    """The loop's part of the record: the global cycle number and time (the law wrote the
-    cycle of its phase), and the timing."""
-    rec = records[ri]
-    rec.cycle = cycle
-    rec.time = time_s
-    rec.period_us = period_us
-    rec.compute_us = compute_us
-    rec.latency_us = latency_us
-
-
 def warm_up_loop_kernels() -> None:
-    """The loop's and the step's own kernels, once, before the first deadline."""
-    stamp_timing(empty_records(1), 0, 0, 0.0, 0.0, 0.0, 0.0)
+    """The step's own kernels, once, before the first deadline."""
     warm_up_step_kernels()
+
+
+class RecordStamp:
+    """The loop's part of a telemetry row: the global cycle number and time (the law wrote the
+    cycle of its phase) and, in real time, the timing. Column views of the rows, made once per
+    phase: a field store is a plain array store."""
+
+    __slots__ = ("cycle", "time", "period_us", "compute_us", "latency_us")
+
+    def __init__(self, records: np.ndarray):
+        self.cycle = records["cycle"]
+        self.time = records["time"]
+        self.period_us = records["period_us"]
+        self.compute_us = records["compute_us"]
+        self.latency_us = records["latency_us"]
 
 
 class CycleStats(FeedbackCounters):
@@ -240,7 +242,7 @@ class ControlLoop:
         throttled = ThrottledWarning(warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr)))
         self.pacing = (RealTimePacing(self.period_ns, policy, clock_ns, self.stats, throttled) if realtime
                        else LockStepPacing(clock_ns))
-        self.step = CycleStep(hw, self.limits, clock_ns, self.stats)
+        self.step = CycleStep(hw, self.limits, clock_ns, self.stats, timed=realtime)
         self.stop_request: str | None = None
         self.due = 0  # deadlines so far, over every call of run()
         self.last_row: int | None = None  # the telemetry row of the last cycle that ran
@@ -255,9 +257,14 @@ class ControlLoop:
 
     def run(self, phases: list[Phase]) -> LoopResult:
         """Run ``phases`` back to back. May be called again (e.g. for a stop ramp after an
-        interruption); in real time the deadlines restart two periods after the call."""
+        interruption); in real time the deadlines restart two periods after the call.
+
+        In real time every cycle's timing goes into :attr:`stats` and its telemetry row; in
+        lock-step there is no schedule to account against, and the loop only counts."""
         result = LoopResult()
         pacing, step, stats, clock = self.pacing, self.step, self.stats, self.clock_ns
+        timed = pacing.realtime
+        wait, run_step, on_cycle = pacing.wait, step.run, self.on_cycle
         dt = 1.0 / self.rate_hz
         t_start = clock()
         due = self.due
@@ -266,50 +273,63 @@ class ControlLoop:
         try:
             for phase in phases:
                 step.bind(phase)
-                records = phase.controller.records
-                n_rec = records.shape[0]
+                n_rec = phase.controller.records.shape[0]
+                stamp = RecordStamp(phase.controller.records)
+                cycle_col, time_col = stamp.cycle, stamp.time
                 name, done, k = phase.name, 0, 0
                 while k < phase.n_cycles:
                     if self.stop_request is not None:
                         result.stop = Stop(StopCondition.REQUESTED, self.stop_request, cycle_ran=False)
                         return result
-                    t_sync = pacing.wait(due)
-                    behind = pacing.behind
-                    if behind:
-                        due += behind
-                        k += behind
-                        stats.missed_deadlines += behind
-                        if k >= phase.n_cycles:
-                            break
+                    if timed:
+                        t_sync = wait(due)
+                        behind = pacing.behind
+                        if behind:
+                            due += behind
+                            k += behind
+                            stats.missed_deadlines += behind
+                            if k >= phase.n_cycles:
+                                break
+                    else:
+                        t_sync = clock()  # lock-step: nothing to wait for
                     ri = due % n_rec
-                    stop = step.run(k, ri, t_sync)
+                    stop = run_step(k, ri, t_sync)
                     if stop is not None and not stop.cycle_ran:
                         result.stop = stop
                         return result
-                    per = t_sync - self._last_sync if self._last_sync else 0
-                    self._last_sync = t_sync
-                    compute = step.t_computed - step.t_feedback
-                    latency = step.t_commanded - t_sync
-                    slot = stats.add(per, compute, step.t_feedback - t_sync, latency)
-                    stamp_timing(records, ri, due, due * dt, per / 1e3, compute / 1e3, latency / 1e3)
+                    if due != k:
+                        # the law stamped the cycle of its phase; the row says the run's
+                        cycle_col[ri] = due
+                        time_col[ri] = due * dt
+                    if timed:
+                        per = t_sync - self._last_sync if self._last_sync else 0
+                        self._last_sync = t_sync
+                        compute = step.t_computed - step.t_feedback
+                        latency = step.t_commanded - t_sync
+                        slot = stats.add(per, compute, step.t_feedback - t_sync, latency)
+                        stamp.period_us[ri] = per / 1e3
+                        stamp.compute_us[ri] = compute / 1e3
+                        stamp.latency_us[ri] = latency / 1e3
                     self.last_row = ri
-                    if self.on_cycle is not None:
-                        self.on_cycle(due, ri)
+                    if on_cycle is not None:
+                        on_cycle(due, ri)
                     due += 1
                     k += 1
                     done += 1
-                    result.cycles += 1
-                    end = clock()
-                    stats.busy_ns[slot] = end - t_sync
-                    pacing.finish(due, t_sync, end)
+                    if timed:
+                        end = clock()
+                        stats.busy_ns[slot] = end - t_sync
+                        pacing.finish(due, t_sync, end)
                     if stop is not None:
                         result.stop = stop
                         return result
                 result.phase_cycles[name] = result.phase_cycles.get(name, 0) + done
+                result.cycles += done
                 done = 0
         finally:
             if done:
                 result.phase_cycles[name] = result.phase_cycles.get(name, 0) + done
+                result.cycles += done
             self.due = due
             stats.cycles_due = due
             result.wall_s = (clock() - t_start) / 1e9

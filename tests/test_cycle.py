@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fakes import FakeClock
 from edcal.runs import prepare_run
 from edcal.simulation import simulate
 from plant_emulator.plant import Plant
@@ -19,14 +20,6 @@ from rt_controller.telemetry.record import empty_records
 from rt_controller.tracking import M_MAX_ABS_E, new_metrics
 from user_errors import UserError
 
-
-class FakeClock:
-    def __init__(self):
-        self.t = 0
-
-    def __call__(self):
-        self.t += 1000
-        return self.t
 
 
 class Scripted(CycleController):

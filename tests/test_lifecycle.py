@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fakes import FakeClock
 from drivers.cia402.errors import DriveFault, FeedbackTimeout
 from edcal.runs import prepare_run
 from plant_emulator.plant import Plant
@@ -183,17 +184,6 @@ def test_a_following_error_stops_at_once_without_a_ramp():
     assert "ramp" not in rep.phases
     np.testing.assert_allclose(hw.last_written, 0.0)
     assert hw.calls[-1] == "deactivate"
-
-
-class FakeClock:
-    """A clock that moves 1 us per reading, plus jumps the test injects."""
-
-    def __init__(self):
-        self.t = 0
-
-    def __call__(self):
-        self.t += 1000
-        return self.t
 
 
 class SlowOnce(Hardware):

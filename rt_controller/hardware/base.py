@@ -107,9 +107,12 @@ class HardwareInterface(abc.ABC):
 
     @abc.abstractmethod
     def read(self) -> tuple[np.ndarray, np.ndarray]:
-        """Start a cycle and return its feedback (q [rad], q_dot [rad/s]).
+        """Start a cycle and return its feedback (q [rad], q_dot [rad/s]), in arrays the
+        interface reuses from cycle to cycle.
 
-        :raises FeedbackMissing: the feedback of this cycle did not all arrive in time.
+        :raises FeedbackMissing: the feedback of this cycle did not all arrive in time; the
+            arrays the last successful ``read`` returned still hold its values (the loop
+            predicts from them).
         :raises HardwareError: the hardware cannot go on.
         """
 

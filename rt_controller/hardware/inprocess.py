@@ -3,7 +3,7 @@ quantization (encoder counts, counts/s, micro N m) and the bus's one-period dela
 
 It stands beside the CAN hardware (ros2_control's mock hardware beside the real one): the same
 contract, so the in-process simulation runs the same loop and the same cycle step as a run over
-the bus. The plant is any object with the emulated plant's two calls (``sync`` and ``failed``);
+the bus. The plant is any object with the emulated plant's ``sync`` and ``ok`` (:class:`SyncedPlant`);
 the controller side never imports the emulator.
 """
 
@@ -19,15 +19,11 @@ from rt_controller.hardware.base import HardwareError, HardwareInterface, JointS
 class SyncedPlant(Protocol):
     """What this hardware needs of a plant."""
 
-    feedback: object  # the samples of the last SYNC: position_counts, velocity_counts_per_s
+    ok: bool  # False once a SYNC found the mechanism outside its reachable workspace
 
     def sync(self, torque_unm: np.ndarray, enabled: np.ndarray):
         """One SYNC: apply the commands received since the last one, advance one period,
-        sample; returns the new feedback."""
-
-    @property
-    def failed(self) -> bool:
-        """True once the mechanism left its reachable workspace (integration stopped)."""
+        sample; returns the new feedback (``position_counts``, ``velocity_counts_per_s``)."""
 
 
 class InProcessHardware(HardwareInterface):
@@ -54,7 +50,7 @@ class InProcessHardware(HardwareInterface):
 
     def read(self):
         fb = self.plant.sync(self.pending_unm, self.enabled)
-        if self.plant.failed:
+        if not self.plant.ok:
             raise HardwareError("the robot left its reachable workspace (the plant stopped integrating)")
         self.scaling.to_joint(fb.position_counts, fb.velocity_counts_per_s, self.q, self.q_dot)
         return self.q, self.q_dot
