@@ -25,15 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.cia402.bus import open_bus
 from dualv import kinematics as kin
 from dualv.description import load_description
-from user_errors import UserError
 from dualv.workspace import check_pose, format_pose
-from drivers.cia402.bus import open_bus
 from edcal.commands._common import add_robot_argument, console, dumps, positive_float
 from edcal.commands.model import parse_pose
-from rt_controller.hardware.base import JointScaling
+from rt_controller.hardware.base import HardwareError, JointScaling
 from rt_controller.hardware.can import CanHardware, CanOptions
+from user_errors import UserError
 
 
 def register(sub) -> None:
@@ -56,16 +56,21 @@ def read_counts(interface: str, channel: str, desc, samples: int) -> np.ndarray:
     """Encoder counts of the four drives, torque off (configured, started, never enabled)."""
     bus = open_bus(interface, channel)
     hw = CanHardware(bus, JointScaling.from_description(desc), 1000.0, CanOptions(lockstep=False, torque_off=True))
+    configured = False
     try:
-        hw.configure()
+        hw.configure()  # drives missing: a user error, reported on one line
+        configured = True
         rows = []
         for _ in range(max(1, samples)):
             hw.read()
             rows.append(hw.counts())
     finally:
-        hw.deactivate()
-        hw.close()
-        bus.shutdown()
+        try:
+            if configured:  # nothing to put back to pre-operational on drives that never answered
+                hw.deactivate()
+        finally:
+            hw.close()
+            bus.shutdown()
     counts = np.array(rows)
     spread = counts.max(axis=0) - counts.min(axis=0)
     if np.any(spread > 2):
@@ -95,7 +100,13 @@ def run(args: argparse.Namespace) -> int:
     desc = load_description(args.robot)
     ref = parse_pose(args.pose) if args.pose else np.asarray(desc.home_pose, dtype=float)
     q_ref = check_pose(desc, ref, what="reference pose").q
-    counts = read_counts(args.interface, args.channel, desc, args.samples)
+    try:
+        counts = read_counts(args.interface, args.channel, desc, args.samples)
+    except HardwareError as exc:
+        if isinstance(exc, UserError):
+            raise
+        console(stderr=True).print(f"edcal home: the drives failed while reading the encoders: {exc}")
+        return 1
     scaling = JointScaling.from_description(desc)
     q = np.empty(4)
     scaling.to_joint(counts, np.zeros(4, dtype=np.int64), q, np.empty(4))
