@@ -12,6 +12,9 @@ Conventions (``docs/bus-protocol.md``, sections 1 and 2), per joint with ``direc
 - velocity actual 0x606C, i32 counts/s:  q_dot = direction * v * 2 pi / cpr
 - target torque (manufacturer object 0x2071), i32 micro N m, on the drive axis:
   wire = round(direction * torque * 1e6), saturated to i32.
+- standard target torque 0x6071, i16 per mille of the rated torque 0x6076 [mN m]:
+  per mille = round(micro N m / rated), saturated to +/- the drive's max torque 0x6072 [per
+  mille]; the drive applies per mille x rated [micro N m] (the quantum: rated / 1000 N m).
 """
 
 from __future__ import annotations
@@ -78,3 +81,24 @@ def joint_torque_to_wire(torque_nm, directions, out_unm):
     for i in range(torque_nm.shape[0]):
         out_unm[i] = nm_to_micro_nm(directions[i] * torque_nm[i])
 
+
+
+@njit(cache=True)
+def micro_nm_to_per_mille(torque_unm, rated_mnm, max_per_mille):
+    """Standard target torque 0x6071 [per mille of the rated torque ``rated_mnm``] of a torque
+    [micro N m]: rounded to nearest (ties to even), saturated to +/- ``max_per_mille``."""
+    v = round(torque_unm / rated_mnm)
+    if v > max_per_mille:
+        return max_per_mille
+    if v < -max_per_mille:
+        return -max_per_mille
+    return v
+
+
+@njit(cache=True)
+def joint_torque_to_per_mille_wire(torque_nm, directions, rated_mnm, max_per_mille, out_unm):
+    """Drive-axis torques [micro N m] a drive commanded in per mille of its rated torque applies
+    (0x6071 x 0x6076), of joint torques [N m]: the quantization of the standard torque object."""
+    for i in range(torque_nm.shape[0]):
+        unm = nm_to_micro_nm(directions[i] * torque_nm[i])
+        out_unm[i] = micro_nm_to_per_mille(unm, rated_mnm[i], max_per_mille[i]) * rated_mnm[i]

@@ -115,6 +115,8 @@ class BusConnection:
     groups: list | None = None  # node ids per channel (default: split evenly in order)
     discover_timeout_s: float = 10.0
     sync_watchdog_ms: float | None = None  # the drives' SYNC watchdog (default 10 periods)
+    #: what the drives exchange (:class:`drivers.cia402.profile.DriveProfile`; None: the EDCAL drive's)
+    profile: object | None = None
 
     def options(self) -> dict:
         kwargs = default_bus_kwargs(self.interface)
@@ -133,7 +135,8 @@ class BusConnection:
 
     def hardware(self, buses: list, scaling: JointScaling, rate_hz: float, lockstep: bool, torque_off: bool = False) -> CanHardware:
         options = CanOptions(lockstep=lockstep, sync_watchdog_periods=self.watchdog_periods(rate_hz), discover_timeout_s=self.discover_timeout_s,
-                             groups=self.groups, torque_off=torque_off, pdo_format=pdo_format_of(self.options()))
+                             groups=self.groups, torque_off=torque_off, pdo_format=pdo_format_of(self.options()),
+                             profile=self.profile)
         return CanHardware(buses if len(buses) > 1 else buses[0], scaling, rate_hz, options)
 
 
@@ -165,7 +168,7 @@ def run_over_bus(
     opts = options or LifecycleOptions()
     opts.realtime = not lockstep
     buses = connection.open()
-    hw = connection.hardware(buses, JointScaling.from_description(run.desc), run.config.rate_hz, lockstep)
+    hw = connection.hardware(buses, JointScaling.from_description(run.desc, connection.profile), run.config.rate_hz, lockstep)
     n_total = run.trajectory.n_samples
     every = max(1, int(run.config.rate_hz // 2)) if opts.realtime else 500
     commit = telemetry.commit if telemetry is not None else None

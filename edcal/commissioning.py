@@ -41,7 +41,7 @@ def run_torque_off(
     records = telemetry.records if telemetry is not None else empty_records(4096)
     monitor = PoseMonitor(desc, rate_hz, records)
     buses = connection.open()
-    hw = connection.hardware(buses, JointScaling.from_description(desc), rate_hz, lockstep=False, torque_off=True)
+    hw = connection.hardware(buses, JointScaling.from_description(desc, connection.profile), rate_hz, lockstep=False, torque_off=True)
     every = max(1, int(rate_hz))
     commit = telemetry.commit if telemetry is not None else None
 

@@ -31,13 +31,16 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     plant_substeps: int = 1,
     overrides: dict | None = None,
+    drive_profile=None,
 ) -> tuple[dict, PreparedRun]:
     """Run one scenario in process. Returns (result record, the prepared run with its records).
 
-    ``progress(done, total)`` is called every few thousand cycles and at the end."""
+    ``progress(done, total)`` is called every few thousand cycles and at the end. ``drive_profile``
+    (:class:`drivers.cia402.profile.DriveProfile`, None: the EDCAL drive's) sets the quantization
+    of the torque command and the encoders, as over the bus with that profile."""
     run = prepare_run(controller, scenario, duration_s, robot, controller_config, rate_hz, keep_records, overrides)
     plant = Plant(run.desc, scenario=scenario, cycle_period_s=run.config.period_s, substeps=plant_substeps)
-    hw = InProcessHardware(plant, JointScaling.from_description(run.desc))
+    hw = InProcessHardware(plant, JointScaling.from_description(run.desc, drive_profile))
     n = run.trajectory.n_samples
     on_cycle = None
     if progress is not None:

@@ -15,6 +15,7 @@ from typing import Callable
 import can
 
 from drivers.can_frames import BitTiming
+from drivers.cia402.profile import DEFAULT_PROFILE, load_profile
 from plant_emulator.bus_timing.medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE
 from plant_emulator.bus_timing.timed_bus import TimedBus
 from plant_emulator.drive.bench_plant import BenchPlant
@@ -51,6 +52,14 @@ class EmulatorOptions:
     data_bitrate: int | None = None
     host_queue: int = DEFAULT_HOST_QUEUE
     node_queue: int = DEFAULT_NODE_QUEUE
+    #: the drives' profile (a shipped name or a TOML path): its EDS is the nodes' dictionary
+    drive_profile: str = DEFAULT_PROFILE
+
+    def eds_path(self) -> str | None:
+        """The EDS of the emulated drives (None: the EDCAL drive's); validates the profile."""
+        if self.drive_profile == DEFAULT_PROFILE:
+            return None
+        return load_profile(self.drive_profile).eds
 
     @property
     def cycle_period_s(self) -> float:
@@ -85,6 +94,7 @@ class EmulatorOptions:
         if len(set(ids)) != len(ids):
             raise UserError(f"--nodes: each node id once, got '{','.join(map(str, ids))}'")
         plan = FaultPlan.parse(self.inject, seed=self.seed, node_ids=ids)
+        self.eds_path()
         return plan, self._bit_timing()
 
     def _bit_timing(self) -> BitTiming | None:
@@ -137,7 +147,7 @@ def build(options: EmulatorOptions, open_bus: Callable[[], can.BusABC]) -> Emula
         if timing is not None:
             bus = TimedBus(bus, timing, host_queue=options.host_queue, node_queue=options.node_queue)
         try:
-            emulator = Emulator(bus, plant, node_ids=options.node_ids, lockstep=options.lockstep,
+            emulator = Emulator(bus, plant, node_ids=options.node_ids, lockstep=options.lockstep, eds_path=options.eds_path(),
                                 cycle_period_s=options.cycle_period_s, advance_step_s=options.advance_step_s,
                                 busy_poll_s=options.busy_poll_s, faults=plan)
         except ValueError as exc:

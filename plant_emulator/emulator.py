@@ -99,8 +99,12 @@ class Emulator:
         self.transmitter = Transmitter(raw_bus(bus), self.report_data)
         ratings = ratings_of_plant(plant)
         self.sync: SyncCycle | None = None  # built once the nodes are (they report plan changes)
+        # A drive whose EDS lacks the manufacturer objects (a standard CiA 402 drive) keeps
+        # them internally with the EDCAL drive's rated values (DriveNode, ``internal``).
         self.nodes = [DriveNode(nid, self.transmitter.send, lockstep=lockstep,
                                 dictionary=rated_dictionary(DriveDictionary.from_eds(eds_path, nid), ratings),
+                                internal=(rated_dictionary(DriveDictionary.from_eds(None, nid), ratings)
+                                          if eds_path is not None else None),
                                 on_sample_plan_change=self._invalidate_sample_plan)
                       for nid in node_ids]
         period = cycle_period_s or getattr(plant, "cycle_period_s", None)

@@ -69,6 +69,9 @@ class DriveSetup:
     rpdo_watchdog_syncs: int = 10
     sync_watchdog_periods: int = 10
     lockstep_sync_timeout_ms: int = 1000
+    #: The manufacturer object holding those watchdogs (:01 RPDO, :02 SYNC, :03 lock-step
+    #: SYNC timeout; 0x2100 of the EDCAL drive); None for a drive without one.
+    watchdog_index: int | None = PROTECTION
 
     def __post_init__(self) -> None:
         if self.rpdos[self.command_rpdo].mapping[0] != CONTROLWORD:
@@ -89,8 +92,8 @@ class DriveSetup:
         for sub, value, purpose in ((1, self.rpdo_watchdog_syncs, "RPDO watchdog [SYNC periods]"),
                                     (2, self.sync_watchdog_periods, "SYNC watchdog [nominal periods]"),
                                     (3, self.lockstep_sync_timeout_ms, "lock-step SYNC timeout [ms]")):
-            if od.get(PROTECTION, sub) is not None:
-                out.append(Expectation(PROTECTION, sub, value, purpose))
+            if self.watchdog_index is not None and od.get(self.watchdog_index, sub) is not None:
+                out.append(Expectation(self.watchdog_index, sub, value, purpose))
         return out
 
     def pdo_cob_id(self, transmit: bool, number: int, node_id: int) -> int:

@@ -39,3 +39,12 @@ def console(stderr: bool = False) -> Console:
 
 def dumps(data) -> str:
     return json.dumps(data, indent=2, default=_jsonable)
+
+
+def add_drive_profile_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--drive-profile", metavar="NAME|PATH", default="edcal-vendor",
+        help="what the drives exchange (torque object and unit, feedback, PDOs, watchdogs): a shipped "
+             "profile (edcal-vendor, the default; cia402-standard: target torque 0x6071 per mille of "
+             "0x6076) or a TOML file written by 'edcal drive-profile --eds FILE'",
+    )

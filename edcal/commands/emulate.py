@@ -19,6 +19,7 @@ from pathlib import Path
 
 from drivers.bus_budget import CycleConfig, plan_cycle
 from drivers.cia402.bus import open_bus
+from edcal.commands._common import add_drive_profile_argument
 from edcal.commands.bus_budget import parse_bitrate
 from plant_emulator.assembly import LOCKSTEP_BUSY_POLL_US, EmulatorOptions, build
 from plant_emulator.bus_timing.medium import DEFAULT_HOST_QUEUE, DEFAULT_NODE_QUEUE
@@ -77,6 +78,7 @@ def register(subparsers) -> None:
     p.add_argument("--json", metavar="PATH", default=None,
                    help="also write the end report as JSON to PATH ('-' for stdout)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_drive_profile_argument(p)
     timing = p.add_argument_group(
         "bus timing (real time only)",
         "Give the bus the timing of a physical one: every frame occupies it for its worst-case "
@@ -140,7 +142,7 @@ def _options(args: argparse.Namespace) -> EmulatorOptions:
         robot=args.robot, cycle_period_us=args.cycle_period_us, substeps=args.substeps,
         busy_poll_us=args.busy_poll_us, inject=tuple(args.inject), seed=args.seed, bus_timing=args.bus_timing,
         bitrate=args.bitrate, data_bitrate=args.data_bitrate, host_queue=args.host_queue,
-        node_queue=args.node_queue)
+        node_queue=args.node_queue, drive_profile=args.drive_profile)
 
 
 def run(args: argparse.Namespace) -> int:

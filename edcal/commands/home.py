@@ -30,7 +30,8 @@ from dualv.description import load_description
 from user_errors import UserError
 from dualv.workspace import check_pose, format_pose
 from drivers.cia402.bus import open_bus
-from edcal.commands._common import add_robot_argument, console, dumps, positive_float
+from drivers.cia402.profile import DEFAULT_PROFILE, load_profile
+from edcal.commands._common import add_drive_profile_argument, add_robot_argument, console, dumps, positive_float
 from edcal.commands.model import parse_pose
 from rt_controller.hardware.base import JointScaling
 from rt_controller.hardware.can import CanHardware, CanOptions
@@ -43,6 +44,7 @@ def register(sub) -> None:
     p.add_argument("--channel", required=True, help="python-can channel")
     p.add_argument("--pose", metavar="X_MM,Y_MM,ALPHA_DEG", help="the reference pose the robot stands at (default: the description's home pose)")
     add_robot_argument(p)
+    add_drive_profile_argument(p)
     p.add_argument("--samples", type=int, default=50, help="encoder samples to take (default 50; they must agree)")
     p.add_argument("--write", metavar="PATH", help="write a copy of the robot description with the new offsets to PATH")
     p.add_argument("--check", action="store_true", help="only check the description's offsets against the reference pose")
@@ -52,10 +54,11 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def read_counts(interface: str, channel: str, desc, samples: int) -> np.ndarray:
+def read_counts(interface: str, channel: str, desc, samples: int, profile=None) -> np.ndarray:
     """Encoder counts of the four drives, torque off (configured, started, never enabled)."""
     bus = open_bus(interface, channel)
-    hw = CanHardware(bus, JointScaling.from_description(desc), 1000.0, CanOptions(lockstep=False, torque_off=True))
+    hw = CanHardware(bus, JointScaling.from_description(desc, profile), 1000.0,
+                     CanOptions(lockstep=False, torque_off=True, profile=profile))
     try:
         hw.configure()
         rows = []
@@ -76,8 +79,8 @@ def read_counts(interface: str, channel: str, desc, samples: int) -> np.ndarray:
     return counts[-1]
 
 
-def offsets_for(desc, counts: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
-    cpr = desc.joint_counts_per_rev
+def offsets_for(desc, counts: np.ndarray, q_ref: np.ndarray, cpr=None) -> np.ndarray:
+    cpr = desc.joint_counts_per_rev if cpr is None else cpr
     d = desc.joint_direction
     return np.array([int(counts[i]) - int(d[i]) * math.floor(q_ref[i] * cpr[i] / (2 * math.pi)) for i in range(4)], dtype=np.int64)
 
@@ -95,8 +98,9 @@ def run(args: argparse.Namespace) -> int:
     desc = load_description(args.robot)
     ref = parse_pose(args.pose) if args.pose else np.asarray(desc.home_pose, dtype=float)
     q_ref = check_pose(desc, ref, what="reference pose").q
-    counts = read_counts(args.interface, args.channel, desc, args.samples)
-    scaling = JointScaling.from_description(desc)
+    profile = None if args.drive_profile == DEFAULT_PROFILE else load_profile(args.drive_profile)
+    counts = read_counts(args.interface, args.channel, desc, args.samples, profile)
+    scaling = JointScaling.from_description(desc, profile)
     q = np.empty(4)
     scaling.to_joint(counts, np.zeros(4, dtype=np.int64), q, np.empty(4))
     pose = np.empty(3)
@@ -113,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
     ok = it > 0 and math.hypot(err[0], err[1]) * 1e3 <= args.tolerance_mm and abs(math.degrees(err[2])) <= args.tolerance_deg
     out["current_offsets_ok"] = bool(ok)
     if not args.check:
-        new = offsets_for(desc, counts, q_ref)
+        own_cpr = profile is not None and profile.increments_per_rev is not None
+        new = offsets_for(desc, counts, q_ref, scaling.counts_per_rev if own_cpr else None)
         out["new_offsets"] = new.tolist()
         if args.write:
             src = Path(desc.path)

@@ -12,7 +12,8 @@ from rich.table import Table
 
 from dualv.description import load_description
 from edcal.bus_run import BusConnection, RealtimeHost, check_bus_budget, parse_groups, run_over_bus, split_channels
-from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
+from drivers.cia402.profile import DEFAULT_PROFILE, load_profile
+from edcal.commands._common import add_controller_config_argument, add_drive_profile_argument, add_robot_argument, console, positive_float
 from edcal.commands.bus_budget import parse_bitrate
 from edcal.commands.simulate import progress_bar, results_table
 from edcal.commissioning import run_torque_off as commission
@@ -61,6 +62,7 @@ def register(sub) -> None:
     p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-' for stdout)")
     p.add_argument("--discover-timeout", type=positive_float, default=10.0, metavar="S", help="wait this long for the four drives to answer (default 10 s)")
     add_robot_argument(p)
+    add_drive_profile_argument(p)
     add_controller_config_argument(p)
     rt = p.add_argument_group("real time")
     rt.add_argument("--cpu", type=int, metavar="N", help="pin the controller to CPU N")
@@ -111,7 +113,14 @@ def connection_of(args) -> BusConnection:
     """Where the drives are, from the command line (the channel and groups checked)."""
     return BusConnection(args.interface, args.channel, bus_kwargs=bus_kwargs(args),
                          groups=parse_groups(args.groups, len(split_channels(args.channel))),
-                         discover_timeout_s=args.discover_timeout, sync_watchdog_ms=args.sync_watchdog_ms)
+                         discover_timeout_s=args.discover_timeout, sync_watchdog_ms=args.sync_watchdog_ms,
+                         profile=profile_of(args))
+
+
+def profile_of(args):
+    """The drive profile of ``--drive-profile`` (validated), or None for the default drive."""
+    name = getattr(args, "drive_profile", DEFAULT_PROFILE)
+    return None if name == DEFAULT_PROFILE else load_profile(name)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -7,7 +7,8 @@ import argparse
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
+from drivers.cia402.profile import DEFAULT_PROFILE, load_profile
+from edcal.commands._common import add_controller_config_argument, add_drive_profile_argument, add_robot_argument, console, positive_float
 from edcal.runs import DEFAULT_DURATION_S, write_json
 from edcal.simulation import simulate
 from tools.recording import write_rrd
@@ -32,6 +33,7 @@ def register(sub) -> None:
     p.add_argument("--rrd", metavar="PATH", help="also write a Rerun recording of every cycle")
     add_robot_argument(p)
     add_controller_config_argument(p)
+    add_drive_profile_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -66,8 +68,15 @@ def simulate_with_progress(controller, scenario, args, label=None, keep_records=
             rate_hz=args.rate,
             keep_records=keep,
             progress=tick,
+            drive_profile=drive_profile_of(args),
         )
     return result, run
+
+
+def drive_profile_of(args):
+    """The validated ``--drive-profile`` of ``args`` (None: the default drive, or no such option)."""
+    name = getattr(args, "drive_profile", DEFAULT_PROFILE)
+    return None if name == DEFAULT_PROFILE else load_profile(name)
 
 
 def results_table(rows: dict[str, dict], title: str, lumped=None) -> Table:

@@ -77,7 +77,8 @@ class DriveNode:
 
     def __init__(self, node_id: int, send: Send, *, dictionary: DriveDictionary | None = None,
                  lockstep: bool = True, sdo_timeout_s: float = 1.0,
-                 on_sample_plan_change: Callable[[], None] | None = None):
+                 on_sample_plan_change: Callable[[], None] | None = None,
+                 internal: DriveDictionary | None = None):
         self.node_id = cob.check_node_id(node_id)
         self._send_raw = send
         #: Called whenever :attr:`fast_sample` or the set of early TPDOs may have changed.
@@ -91,7 +92,14 @@ class DriveNode:
         self.lockstep = lockstep
         self.traffic = TrafficCounters()
         #: The object values; one dict for the node's life (a reset refills it), shared by the parts.
+        #: Manufacturer objects the node's own logic keeps (its torque in micro N m 0x2071, its
+        #: watchdogs 0x2100, ...) that ``dictionary`` lacks (a standard CiA 402 drive's EDS): held
+        #: with ``internal``'s defaults, invisible over SDO and PDO, as a drive's built-in settings.
+        self._internal = {} if internal is None else {
+            key: value for key, value in internal.defaults().items()
+            if 0x2000 <= key[0] < 0x6000 and self.od.get(*key) is None}
         self._values: dict[tuple[int, int], Value] = self.od.defaults()
+        self._values.update(self._internal)
         self.sm = DriveStateMachine(self._values, self._on_transition)
         self.pdo = PdoEngine(self.od, self._values, send, self._materialize)
         self.protections = Protections(self._values, self._fault, lockstep=lockstep)
@@ -170,6 +178,7 @@ class DriveNode:
             self._leave_operational(NmtState.INITIALISING)
             self._values.clear()
             self._values.update(self.od.defaults())
+            self._values.update(self._internal)
             self.sm.reset()
             self.protections.limited = False
             self._feedback_stale = self._target_stale = False

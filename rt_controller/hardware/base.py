@@ -56,21 +56,44 @@ class JointScaling:
     """Encoder resolution, zero offsets and directions of the four joints (robot description
     sections [encoder] and [joints])."""
 
-    def __init__(self, counts_per_rev, offsets, directions):
-        """``counts_per_rev``: one value for every joint, or one per joint."""
+    def __init__(self, counts_per_rev, offsets, directions, rated_torque_mnm=None, max_torque_per_mille=None):
+        """``counts_per_rev``: one value for every joint, or one per joint. ``rated_torque_mnm``
+        (with ``max_torque_per_mille``): the drives take the standard target torque 0x6071 in
+        per mille of this rated torque 0x6076 [mN m], so a command is quantized to rated / 1000
+        [N m] and saturated to +/- the max torque 0x6072 [per mille]; None: micro N m."""
         self.counts_per_rev = np.broadcast_to(np.asarray(counts_per_rev, dtype=float), (4,)).copy()
         self.offsets = np.asarray(offsets, dtype=np.int64).copy()
         self.directions = np.asarray(directions, dtype=np.int64).copy()
+        self.rated_torque_mnm = None
+        self.max_torque_per_mille = None
+        if rated_torque_mnm is not None:
+            self.rated_torque_mnm = np.broadcast_to(np.asarray(rated_torque_mnm, dtype=np.int64), (4,)).copy()
+            self.max_torque_per_mille = np.broadcast_to(np.asarray(max_torque_per_mille, dtype=np.int64), (4,)).copy()
 
     @classmethod
-    def from_description(cls, desc) -> "JointScaling":
-        return cls(desc.joint_counts_per_rev, desc.joint_offset_counts, desc.joint_direction)
+    def from_description(cls, desc, profile=None) -> "JointScaling":
+        """The scaling of the description's joints; with a ``profile``
+        (:class:`drivers.cia402.profile.DriveProfile`) its encoder resolution and torque unit
+        (per mille: the rated and peak torque the emulated drives report from the description,
+        0x6076 and 0x6072)."""
+        cpr = desc.joint_counts_per_rev
+        if profile is not None and profile.increments_per_rev is not None:
+            cpr = profile.increments_per_rev
+        if profile is None or not profile.per_mille:
+            return cls(cpr, desc.joint_offset_counts, desc.joint_direction)
+        rated = round(desc.continuous_torque * 1e3)
+        return cls(cpr, desc.joint_offset_counts, desc.joint_direction, rated_torque_mnm=rated,
+                   max_torque_per_mille=round(desc.peak_torque / desc.continuous_torque * 1e3))
 
     def to_joint(self, position_counts, velocity_counts, q_out, q_dot_out) -> None:
         units.feedback_to_joint(position_counts, velocity_counts, self.counts_per_rev, self.offsets, self.directions, q_out, q_dot_out)
 
     def to_wire(self, torque_nm, out_unm) -> None:
-        units.joint_torque_to_wire(torque_nm, self.directions, out_unm)
+        if self.rated_torque_mnm is None:
+            units.joint_torque_to_wire(torque_nm, self.directions, out_unm)
+        else:
+            units.joint_torque_to_per_mille_wire(torque_nm, self.directions, self.rated_torque_mnm,
+                                                 self.max_torque_per_mille, out_unm)
 
     def warm_up(self) -> None:
         """Both conversions once: numba loads a kernel on its first call (milliseconds)."""

@@ -57,6 +57,9 @@ class CanOptions:
     torque_off: bool = False
     #: the frames of the cyclic exchange: classic, fd or fd-brs (CAN FD with bit-rate switching)
     pdo_format: str = "classic"
+    #: what the drives exchange (:class:`drivers.cia402.profile.DriveProfile`; None: the EDCAL
+    #: drive's default setup and EDS)
+    profile: object | None = None
 
 
 class CanHardware(HardwareInterface):
@@ -74,14 +77,19 @@ class CanHardware(HardwareInterface):
         if sorted(n for g in groups for n in g) != sorted(node_ids):
             raise ValueError(f"the drive groups {groups} must hold each of the nodes {list(node_ids)} once")
         period_us = int(round(1e6 / rate_hz))
-        self.setup = DriveSetup(cycle_period_us=period_us, heartbeat_ms=o.heartbeat_ms, sync_watchdog_periods=int(o.sync_watchdog_periods))
+        if o.profile is None:
+            self.setup = DriveSetup(cycle_period_us=period_us, heartbeat_ms=o.heartbeat_ms, sync_watchdog_periods=int(o.sync_watchdog_periods))
+            eds_path = None
+        else:
+            self.setup = o.profile.setup(period_us, sync_watchdog_periods=int(o.sync_watchdog_periods), heartbeat_ms=o.heartbeat_ms)
+            eds_path = o.profile.eds
         if feedback_timeout_s is None:
             # Generous while configuring and enabling (and for every cycle in lock-step, where
             # the emulator answers when it has integrated). A real-time run switches to a
             # deadline of about a period with enter_cyclic() once the drives are enabled.
             feedback_timeout_s = 1.0 if lockstep else 0.5
         self.slow_feedback_timeout_s = feedback_timeout_s
-        self.masters = [Cia402Master(b, g, setup=self.setup, feedback_timeout_s=feedback_timeout_s, pdo_format=o.pdo_format)
+        self.masters = [Cia402Master(b, g, setup=self.setup, eds_path=eds_path, feedback_timeout_s=feedback_timeout_s, pdo_format=o.pdo_format)
                         for b, g in zip(buses, groups)]
         self.master = self.masters[0]
         self.groups = groups
@@ -109,10 +117,22 @@ class CanHardware(HardwareInterface):
                 self.discovered.update(m.discover(self.discover_timeout_s))
             for m in self.masters:
                 m.configure()
+            self._rated_from_drives()
             for m in self.masters:
                 m.start()
         except DriveError as exc:
             raise HardwareError.caused_by(exc) from exc
+
+    def _rated_from_drives(self) -> None:
+        """A per-mille torque: quantize to the rated torque 0x6076 each drive reported (the
+        description's is the emulated drive's; a real drive's may differ)."""
+        rated = self.scaling.rated_torque_mnm
+        if rated is None:
+            return
+        for j, (g, i) in enumerate(self._joint_src):
+            m = self.masters[g]
+            if m.cyclic.torque_per_mille:
+                rated[j] = m.cyclic.rated_mnm[i]
 
     def activate(self) -> None:
         if self.torque_off:

@@ -1,0 +1,330 @@
+"""Drive profiles: what the master exchanges with a drive, as data (a TOML file, validated once).
+
+A profile names the object that carries the torque command and its unit, the feedback objects
+and their scaling to SI, the PDO numbers, transmission types and COB-IDs, the SYNC, the heartbeat
+and the watchdog objects. Two ship in ``drivers/data/``: ``edcal-vendor`` (the drive of the
+emulator, micro N m in the manufacturer object 0x2071, the default) and ``cia402-standard`` (any
+CiA 402 drive: the standard target torque 0x6071 in per mille of the rated torque 0x6076).
+``edcal drive-profile --eds FILE`` writes one from a drive's EDS.
+
+Every value may be plain or an inline table ``{ value = ..., unit = "...", source = "...",
+note = "..." }`` (sources: ``cia402`` the profile standard, ``cia301``, ``eds`` the drive's
+EDS, ``vendor`` its manual, ``assumed``, ``derived``, ``user``). The profile is checked against
+the EDS it names: an object the EDS lacks, one that is not PDO-mappable, a torque object of the
+wrong type, a mapping longer than a CAN frame: refused with the object named
+(:class:`ProfileError`, one line).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from drivers.cia402.objects import (
+    CONTROLWORD, POSITION_ACTUAL, RATED_TORQUE_MNM, STATUSWORD, TARGET_TORQUE_PERMILLE, VELOCITY_ACTUAL,
+)
+from drivers.cia402.od import INTEGER16, INTEGER32, DriveDictionary
+from drivers.cia402.setup import DriveSetup, PdoSetup
+from user_errors import ConfigError
+
+DEFAULT_PROFILE = "edcal-vendor"
+SHIPPED = ("edcal-vendor", "cia402-standard")
+SOURCES = ("cia402", "cia301", "eds", "vendor", "assumed", "derived", "user")
+
+#: Torque units a profile may declare for the command object, with the data type that carries them.
+MICRO_NM = "micro N m"
+PER_MILLE = "per mille of rated torque"
+TORQUE_UNITS = {MICRO_NM: INTEGER32, PER_MILLE: INTEGER16}
+#: Velocity units the master converts (increments of the position encoder per second).
+VELOCITY_UNITS = ("increments/s",)
+#: ``increments_per_rev`` may name the robot description's encoder resolution instead of a number.
+FROM_DESCRIPTION = "robot description"
+#: Payload of a classic CAN frame [bytes].
+CLASSIC_PAYLOAD = 8
+
+
+class ProfileError(ConfigError):
+    """A drive profile that does not validate (the message names the profile, key and object)."""
+
+
+def data_dir() -> Path:
+    return Path(str(resources.files("drivers") / "data"))
+
+
+@dataclass(frozen=True)
+class PdoProfile:
+    number: int
+    transmission_type: int
+    mapping: tuple[tuple[int, int], ...]
+
+
+@dataclass(frozen=True)
+class DriveProfile:
+    """A validated drive profile (:func:`load_profile`)."""
+
+    name: str
+    path: str
+    eds: str
+    command: PdoProfile
+    status: PdoProfile
+    feedback: PdoProfile
+    torque_unit: str
+    #: the rated torque object the per-mille command refers to (None for micro N m)
+    rated_torque: tuple[int, int] | None
+    #: encoder increments per joint revolution, or None: the robot description's
+    increments_per_rev: int | None
+    velocity_unit: str
+    heartbeat_ms: int
+    #: the manufacturer object of the drive's watchdogs (None: the drive has none the master sets)
+    watchdog_object: int | None
+    rpdo_watchdog_syncs: int
+    lockstep_sync_timeout_ms: int
+    sources: dict[str, str] = field(default_factory=dict, compare=False)
+
+    @property
+    def torque_object(self) -> tuple[int, int]:
+        return self.command.mapping[1]
+
+    @property
+    def per_mille(self) -> bool:
+        return self.torque_unit == PER_MILLE
+
+    def setup(self, cycle_period_us: int, sync_watchdog_periods: int = 10, heartbeat_ms: int | None = None) -> DriveSetup:
+        """The master's :class:`DriveSetup` for this profile at a cycle period."""
+        return DriveSetup(
+            cycle_period_us=cycle_period_us,
+            heartbeat_ms=self.heartbeat_ms if heartbeat_ms is None else heartbeat_ms,
+            rpdos={self.command.number: PdoSetup(self.command.transmission_type, self.command.mapping)},
+            tpdos={self.status.number: PdoSetup(self.status.transmission_type, self.status.mapping),
+                   self.feedback.number: PdoSetup(self.feedback.transmission_type, self.feedback.mapping)},
+            command_rpdo=self.command.number, status_tpdo=self.status.number, feedback_tpdo=self.feedback.number,
+            rpdo_watchdog_syncs=self.rpdo_watchdog_syncs, sync_watchdog_periods=sync_watchdog_periods,
+            lockstep_sync_timeout_ms=self.lockstep_sync_timeout_ms,
+            watchdog_index=self.watchdog_object)
+
+    def dictionary(self, node_id: int | None = None) -> DriveDictionary:
+        return DriveDictionary.from_eds(self.eds, node_id)
+
+
+def resolve_profile_path(name_or_path: str | None) -> Path:
+    """A shipped profile's file by name, or a path to a TOML file."""
+    text = name_or_path or DEFAULT_PROFILE
+    if text in SHIPPED:
+        return data_dir() / f"{text}.toml"
+    p = Path(text)
+    if p.suffix != ".toml" or not p.is_file():
+        raise ProfileError(f"--drive-profile {text}: neither a shipped profile ({', '.join(SHIPPED)}) "
+                           "nor a TOML file; write one with: edcal drive-profile --eds FILE --write NAME.toml")
+    return p
+
+
+def load_profile(name_or_path: str | None = None) -> DriveProfile:
+    """Load and validate a profile (a shipped name or a path); :class:`ProfileError` if it is wrong."""
+    path = resolve_profile_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ProfileError(f"drive profile {path}: cannot read it: {exc}") from None
+    return profile_from_dict(data, str(path))
+
+
+def parse_key(text: Any) -> tuple[int, int]:
+    """``"0x6071"`` or ``"0x6071:00"`` -> (0x6071, 0)."""
+    if not isinstance(text, str):
+        raise ValueError(f"{text!r} is not an object key such as \"0x6071:00\"")
+    index, _, sub = text.partition(":")
+    try:
+        i, s = int(index, 16), int(sub, 16) if sub else 0
+    except ValueError:
+        raise ValueError(f"{text!r} is not an object key such as \"0x6071:00\"") from None
+    if not (0 < i <= 0xFFFF and 0 <= s <= 0xFF):
+        raise ValueError(f"{text!r} is outside the object dictionary (index 0x0001-0xFFFF, sub-index 00-FF)")
+    return i, s
+
+
+def key_text(key: tuple[int, int]) -> str:
+    return f"0x{key[0]:04X}:{key[1]:02X}"
+
+
+_SCHEMA: dict[str, dict[str, str]] = {
+    "": {"name": "str", "eds": "str", "description": "str"},
+    "command": {"rpdo": "pdo", "transmission": "tt", "mapping": "keys", "torque_unit": "str", "rated_torque": "key"},
+    "status": {"tpdo": "pdo", "transmission": "tt", "mapping": "keys"},
+    "feedback": {"tpdo": "pdo", "transmission": "tt", "mapping": "keys", "increments_per_rev": "cpr", "velocity_unit": "str"},
+    "communication": {"cob_ids": "str", "sync": "bool", "heartbeat_ms": "int_pos"},
+    "watchdog": {"object": "key_or_none", "rpdo_syncs": "int_pos", "lockstep_sync_timeout_ms": "int_pos"},
+}
+_OPTIONAL = {"description", "command.rated_torque"}
+
+
+def profile_from_dict(data: dict, origin: str = "<dict>") -> DriveProfile:
+    problems: list[str] = []
+    values: dict[str, Any] = {}
+    sources: dict[str, str] = {}
+    for section in set(data) - set(_SCHEMA) - set(_SCHEMA[""]):
+        problems.append(f"unknown key '{section}'")
+    for section, keys in _SCHEMA.items():
+        table = data if section == "" else data.get(section)
+        if not isinstance(table, dict):
+            problems.append(f"missing section [{section}]")
+            continue
+        if section:
+            for k in set(table) - set(keys):
+                problems.append(f"unknown key '{section}.{k}' (allowed: {', '.join(keys)})")
+        for key, kind in keys.items():
+            dotted = f"{section}.{key}" if section else key
+            if key not in table:
+                if dotted not in _OPTIONAL:
+                    problems.append(f"missing '{dotted}'")
+                continue
+            raw, src, err = _unwrap(table[key])
+            if err is None:
+                raw, err = _check(kind, raw)
+            if err is not None:
+                problems.append(f"'{dotted}' {err}")
+                continue
+            values[dotted], sources[dotted] = raw, src
+    if problems:
+        raise ProfileError(f"drive profile {origin}: " + "; ".join(problems))
+    eds = Path(values["eds"])
+    if not eds.is_absolute():
+        base = Path(origin).parent if origin != "<dict>" else data_dir()
+        eds = base / eds if (base / eds).is_file() else data_dir() / eds
+    if not eds.is_file():
+        raise ProfileError(f"drive profile {origin}: 'eds' {values['eds']}: no such file")
+    try:
+        od = DriveDictionary.from_eds(eds)
+    except Exception as exc:  # canopen's parser raises what the file provokes
+        raise ProfileError(f"drive profile {origin}: 'eds' {eds}: not a readable EDS ({exc})") from None
+    profile = DriveProfile(
+        name=values["name"], path=origin, eds=str(eds),
+        command=PdoProfile(values["command.rpdo"], values["command.transmission"], values["command.mapping"]),
+        status=PdoProfile(values["status.tpdo"], values["status.transmission"], values["status.mapping"]),
+        feedback=PdoProfile(values["feedback.tpdo"], values["feedback.transmission"], values["feedback.mapping"]),
+        torque_unit=values["command.torque_unit"], rated_torque=values.get("command.rated_torque"),
+        increments_per_rev=values["feedback.increments_per_rev"], velocity_unit=values["feedback.velocity_unit"],
+        heartbeat_ms=values["communication.heartbeat_ms"], watchdog_object=values["watchdog.object"],
+        rpdo_watchdog_syncs=values["watchdog.rpdo_syncs"],
+        lockstep_sync_timeout_ms=values["watchdog.lockstep_sync_timeout_ms"], sources=sources)
+    problems = check_against(profile, od, values)
+    if problems:
+        raise ProfileError(f"drive profile {origin}: " + "; ".join(problems))
+    return profile
+
+
+def check_against(p: DriveProfile, od: DriveDictionary, values: dict | None = None) -> list[str]:
+    """What in profile ``p`` the dictionary ``od`` (the drive's EDS) cannot do, one text each."""
+    out: list[str] = []
+    values = values or {}
+    eds = Path(od.source).name
+    if p.torque_unit not in TORQUE_UNITS:
+        out.append(f"'command.torque_unit' {p.torque_unit!r}: must be one of {', '.join(map(repr, TORQUE_UNITS))}")
+    if p.velocity_unit not in VELOCITY_UNITS:
+        out.append(f"'feedback.velocity_unit' {p.velocity_unit!r}: the master converts {', '.join(VELOCITY_UNITS)} only; "
+                   "set the drive's velocity factor (0x6091/0x60A9) so 0x606C is in increments/s")
+    if values.get("communication.cob_ids", "pre-defined connection set") != "pre-defined connection set":
+        out.append("'communication.cob_ids' must be \"pre-defined connection set\" (0x180/0x200/0x280 + node id)")
+    if values.get("communication.sync", True) is not True:
+        out.append("'communication.sync' must be true: the cyclic exchange is SYNC-driven (CiA 402 cyclic synchronous modes)")
+    for name, pdo, comm, mapping_index, kind in (
+            ("command", p.command, 0x1400, 0x1600, "RPDO"), ("status", p.status, 0x1800, 0x1A00, "TPDO"),
+            ("feedback", p.feedback, 0x1800, 0x1A00, "TPDO")):
+        n = pdo.number
+        if not od.has_index(comm + n - 1) or not od.has_index(mapping_index + n - 1):
+            out.append(f"'{name}' {kind}{n}: the EDS {eds} has no 0x{comm + n - 1:04X}/0x{mapping_index + n - 1:04X}")
+        size = 0
+        for key in pdo.mapping:
+            e = od.get(*key)
+            if e is None:
+                out.append(f"'{name}.mapping' {key_text(key)}: the EDS {eds} lacks this object")
+                continue
+            if not e.pdo_mappable:
+                out.append(f"'{name}.mapping' {key_text(key)} ({e.name}): not PDO-mappable in the EDS {eds}")
+            size += e.size or 0
+        if size > CLASSIC_PAYLOAD:
+            objs = " + ".join(key_text(k) for k in pdo.mapping)
+            out.append(f"'{name}.mapping' {kind}{n} maps {size} bytes ({objs}): a classic CAN frame carries {CLASSIC_PAYLOAD}")
+        if name != "status" and not 1 <= pdo.transmission_type <= 240:
+            out.append(f"'{name}.transmission' {pdo.transmission_type}: the cyclic PDOs are synchronous (1..240)")
+    if p.command.number == 0 or p.status.number == p.feedback.number:
+        out.append("'status.tpdo' and 'feedback.tpdo' must be two different TPDOs")
+    cm = p.command.mapping
+    if len(cm) != 2 or cm[0] != CONTROLWORD:
+        out.append(f"'command.mapping' must be the controlword {key_text(CONTROLWORD)} then the torque object")
+    elif p.torque_unit in TORQUE_UNITS:
+        e = od.get(*cm[1])
+        want = TORQUE_UNITS[p.torque_unit]
+        if e is not None and e.data_type != want:
+            from drivers.cia402.od import TYPE_NAMES
+            out.append(f"torque object {key_text(cm[1])} ({e.name}) is {e.type_name} in the EDS {eds}; "
+                       f"'{p.torque_unit}' is carried by {TYPE_NAMES[want]}")
+        if p.per_mille and cm[1] != TARGET_TORQUE_PERMILLE:
+            out.append(f"per mille of the rated torque is the standard target torque {key_text(TARGET_TORQUE_PERMILLE)}, "
+                       f"not {key_text(cm[1])}")
+    if p.per_mille:
+        if p.rated_torque != RATED_TORQUE_MNM:
+            out.append(f"'command.rated_torque' must be the motor rated torque {key_text(RATED_TORQUE_MNM)} [mN m]")
+        elif od.get(*RATED_TORQUE_MNM) is None:
+            out.append(f"'command.rated_torque' {key_text(RATED_TORQUE_MNM)}: the EDS {eds} lacks this object")
+    if p.status.mapping != (STATUSWORD,):
+        out.append(f"'status.mapping' must be the statusword {key_text(STATUSWORD)} alone")
+    if p.feedback.mapping != (POSITION_ACTUAL, VELOCITY_ACTUAL):
+        if not any("feedback.mapping" in t for t in out):
+            out.append(f"'feedback.mapping' must be position actual {key_text(POSITION_ACTUAL)} then velocity actual "
+                       f"{key_text(VELOCITY_ACTUAL)}")
+    if p.watchdog_object is not None and not od.has_index(p.watchdog_object):
+        out.append(f"'watchdog.object' 0x{p.watchdog_object:04X}: the EDS {eds} lacks this object (use \"none\")")
+    return out
+
+
+def _unwrap(entry: Any) -> tuple[Any, str, str | None]:
+    if isinstance(entry, dict):
+        extra = set(entry) - {"value", "unit", "source", "note"}
+        if "value" not in entry:
+            return None, "", "an inline table needs a 'value' key"
+        if extra:
+            return None, "", f"unknown keys {sorted(extra)} (allowed: value, unit, source, note)"
+        src = entry.get("source", "user")
+        if src not in SOURCES:
+            return None, "", f"source = {src!r}: must be one of {', '.join(SOURCES)}"
+        return entry["value"], src, None
+    return entry, "user", None
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _check(kind: str, raw: Any) -> tuple[Any, str | None]:
+    try:
+        if kind == "str":
+            return (raw, None) if isinstance(raw, str) and raw else (None, "must be a non-empty string")
+        if kind == "bool":
+            return (raw, None) if isinstance(raw, bool) else (None, "must be true or false")
+        if kind == "int_pos":
+            return (raw, None) if _is_int(raw) and raw > 0 else (None, f"{raw!r}: must be a positive integer")
+        if kind == "pdo":
+            return (raw, None) if _is_int(raw) and 1 <= raw <= 512 else (None, f"{raw!r}: a PDO number is 1..512")
+        if kind == "tt":
+            ok = _is_int(raw) and (0 <= raw <= 240 or raw in (252, 253, 254, 255))
+            return (raw, None) if ok else (None, f"{raw!r}: a transmission type is 0..240 or 252..255")
+        if kind == "key":
+            return parse_key(raw), None
+        if kind == "key_or_none":
+            return (None, None) if raw == "none" else (parse_key(raw)[0], None)
+        if kind == "keys":
+            if not isinstance(raw, list) or not raw:
+                return None, "must be a list of object keys such as [\"0x6040:00\", \"0x6071:00\"]"
+            return tuple(parse_key(k) for k in raw), None
+        if kind == "cpr":
+            if raw == FROM_DESCRIPTION:
+                return None, None
+            ok = _is_int(raw) and raw > 0 and math.isfinite(raw)
+            return (raw, None) if ok else (None, f"{raw!r}: increments per revolution (> 0) or \"{FROM_DESCRIPTION}\"")
+    except ValueError as exc:
+        return None, str(exc)
+    raise AssertionError(kind)

@@ -1,0 +1,75 @@
+"""Drive profiles: validation against the EDS, the standard CiA 402 drive emulated, and the
+lock-step identity per profile (over the bus equals the in-process simulation with it)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from drivers.cia402.profile import ProfileError, data_dir, load_profile, profile_from_dict
+from drivers.cia402.setup import DriveSetup
+from edcal.simulation import simulate
+from tests.test_bus_run import start_emulator, start_run, stop
+
+
+def shipped(name: str) -> dict:
+    return tomllib.loads((data_dir() / f"{name}.toml").read_text())
+
+
+def test_the_vendor_profile_is_the_default_setup_and_the_standard_one_maps_0x6071():
+    assert load_profile("edcal-vendor").setup(100) == DriveSetup()
+    std = load_profile("cia402-standard")
+    assert std.per_mille and std.torque_object == (0x6071, 0) and std.watchdog_object is None
+    assert std.setup(100).rpdos[1].mapping == ((0x6040, 0), (0x6071, 0))
+
+
+@pytest.mark.parametrize("edit, named", [
+    (lambda d: d["feedback"].update(mapping=["0x6064:00", "0x606C:00", "0x6077:00"]), "'feedback.mapping' TPDO2 maps 10 bytes"),
+    (lambda d: d["command"].update(mapping=["0x6040:00", "0x2071:00"]), "0x2071:00: the EDS cia402_standard_drive.eds lacks this object"),
+    (lambda d: d["command"].update(torque_unit="micro N m"), "torque object 0x6071:00 (Target torque) is INTEGER16"),
+    (lambda d: d["watchdog"].update(object="0x2100"), "'watchdog.object' 0x2100"),
+    (lambda d: d["command"].update(rpdo=9), "RPDO9"),
+    (lambda d: d["communication"].update(sync=False), "'communication.sync' must be true"),
+    (lambda d: d["feedback"].update(velocity_unit="rpm"), "'feedback.velocity_unit' 'rpm'"),
+    (lambda d: d["command"].update(typo=1), "unknown key 'command.typo'"),
+])
+def test_a_wrong_profile_is_refused_with_the_object_named_on_one_line(edit, named):
+    data = shipped("cia402-standard")
+    edit(data)
+    with pytest.raises(ProfileError) as err:
+        profile_from_dict(data, str(data_dir() / "cia402-standard.toml"))
+    assert named in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+
+def test_the_command_line_refuses_a_bad_profile_with_exit_status_2(tmp_path):
+    data = (data_dir() / "cia402-standard.toml").read_text().replace('"0x6040:00", "0x6071:00"', '"0x6040:00", "0x2071:00"')
+    data = data.replace('value = "cia402_standard_drive.eds"', f'value = "{data_dir() / "cia402_standard_drive.eds"}"')
+    bad = tmp_path / "bad.toml"
+    bad.write_text(data)
+    r = subprocess.run([sys.executable, "-m", "edcal", "simulate", "--drive-profile", str(bad), "--duration", "0.01", "--quiet"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert "0x2071:00" in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_lockstep_run_with_the_standard_drive_reproduces_the_simulation_with_its_profile(processes, uvcan_channel, tmp_path):
+    profile = ("--drive-profile", "cia402-standard")
+    emu, emu_report = start_emulator(processes, "uvcan", uvcan_channel, tmp_path, *profile)
+    run, out = start_run(processes, "uvcan", uvcan_channel, tmp_path, "--controller", "edcal", "--duration", "0.5", *profile)
+    run.stdout.read()
+    assert run.wait(120) == 0, (tmp_path / "run.log").read_text()
+    over_bus = json.loads(out.read_text())
+    in_process, _ = simulate("edcal", "nominal", 0.5, keep_records=False, drive_profile=load_profile("cia402-standard"))
+    vendor, _ = simulate("edcal", "nominal", 0.5, keep_records=False)
+    assert over_bus["cycles"] == in_process["cycles"] == 5000
+    for key in ("rmse_xy_m", "rmse_alpha_deg", "theta_hat", "torque_rms_nm"):
+        assert over_bus[key] == in_process[key], key
+    assert in_process["torque_rms_nm"] != vendor["torque_rms_nm"]  # the per-mille quantization is there
+    assert over_bus["stop_reason"] == "completed" and over_bus["drives_disabled"]
+    assert stop(emu) == 0
+    report = json.loads(emu_report.read_text())
+    assert report["unknown_id"] == 0 and report["error_frames"] == 0
