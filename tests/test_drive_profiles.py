@@ -73,3 +73,49 @@ def test_a_lockstep_run_with_the_standard_drive_reproduces_the_simulation_with_i
     assert stop(emu) == 0
     report = json.loads(emu_report.read_text())
     assert report["unknown_id"] == 0 and report["error_frames"] == 0
+
+
+def test_scan_reports_a_fresh_standard_drive_and_a_canopen_master_reads_its_rpdo1_back(processes, uvcan_channel, tmp_path):
+    import can
+    import canopen
+
+    from drivers.cia402.master import Cia402Master
+
+    std = load_profile("cia402-standard")
+    start_emulator(processes, "uvcan", uvcan_channel, tmp_path, "--drive-profile", "cia402-standard")
+    scan = subprocess.run([sys.executable, "-m", "edcal", "scan", "--interface", "uvcan", "--channel", uvcan_channel,
+                           "--drive-profile", "cia402-standard", "--json", "--timeout", "2", "--sdo-timeout", "2"],
+                          capture_output=True, text=True, timeout=60)
+    assert scan.returncode == 0, scan.stdout + scan.stderr  # a drive in its power-up state is usable
+    result = json.loads(scan.stdout)
+    assert result["all_ready"] is True and result["all_match"] is False
+    assert all(n["power_up"] and n["mode"] == 0 and any("0x6060" in m for m in n["mismatches"]) for n in result["nodes"])
+    assert all(n["product_code"] == 0x04020402 for n in result["nodes"])
+    with can.Bus(interface="uvcan", channel=uvcan_channel) as bus:
+        master = Cia402Master(bus, setup=std.setup(100), eds_path=std.eds, sdo_timeout_s=2.0)
+        master.discover(10.0)
+        master.configure()
+        assert list(master.cyclic.rated_mnm) == [22000] * 4  # 0x6076 read from each drive
+    network = canopen.Network()
+    network.connect(interface="uvcan", channel=uvcan_channel)
+    try:
+        node = network.add_node(3, std.eds)
+        with pytest.raises(canopen.SdoAbortedError):
+            node.sdo.upload(0x2071, 0)  # a standard drive has no manufacturer torque object
+        rpdo1 = node.rpdo[1]
+        rpdo1.read()
+        assert rpdo1.enabled and rpdo1.cob_id == 0x203 and rpdo1.trans_type == 1
+        assert [(v.index, v.subindex, v.length) for v in rpdo1.map] == [(0x6040, 0, 16), (0x6071, 0, 16)]
+    finally:
+        network.disconnect()
+
+
+def test_a_narrow_terminal_drops_the_least_important_scan_columns_not_the_names():
+    from edcal.commands.scan import COLUMNS, fit_columns
+
+    row = {"node": "1", "heard": "heartbeat", "NMT": "PRE-OPERATIONAL", "device type": "0x00020192",
+           "CiA 402 state": "SWITCH_ON_DISABLED", "mode": "0/0", "matches": "power-up, configure sets it"}
+    assert fit_columns([row], 200) == list(COLUMNS)
+    narrow = fit_columns([row], 80)
+    assert narrow[:4] == ["node", "matches", "CiA 402 state", "mode"] and "heard" not in narrow
+    assert fit_columns([row], 20) == ["node", "matches", "CiA 402 state"]

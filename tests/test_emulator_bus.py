@@ -363,8 +363,10 @@ def test_canopen_library_and_edcal_scan_against_the_emulator_process(emulator_pr
     scan = subprocess.run([sys.executable, "-m", "edcal", "scan", "--interface", interface, "--channel", channel,
                            "--json", "--timeout", "0.5", "--sdo-timeout", "2"],
                           capture_output=True, text=True, timeout=60)
-    assert scan.returncode == 1, scan.stderr  # mode 0 until the driver configures it
+    assert scan.returncode == 0, scan.stderr  # mode 0 until the driver configures it: reported, not failed
     result = json.loads(scan.stdout)
+    assert result["all_match"] is False and result["all_ready"] is True
+    assert all(n["power_up"] for n in result["nodes"])
     assert [n["node_id"] for n in result["nodes"]] == [1, 2, 3, 4]
     assert all(n["answered"] and n["device_type"] == 0x00020192 for n in result["nodes"])
     assert all(any("0x6060" in m for m in n["mismatches"]) for n in result["nodes"])

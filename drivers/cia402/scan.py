@@ -43,16 +43,32 @@ class NodeScan:
     mode: int | None = None
     mode_display: int | None = None
     pdos: list[PdoScan] = field(default_factory=list)
+    #: every object that differs from what the driver sets
     mismatches: list[str] = field(default_factory=list)
+    #: of those, what configuration cannot change (the device type): the drive is not usable as is
+    incompatible: list[str] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
 
     @property
     def matches(self) -> bool:
         return self.answered and not self.mismatches and not self.errors
 
+    @property
+    def ready(self) -> bool:
+        """Answers, and configuration makes it what the driver needs (a drive in its power-up
+        state, mode of operation 0, is ready: ``edcal run`` configures it)."""
+        return self.answered and not self.incompatible and not self.errors
+
+    @property
+    def power_up(self) -> bool:
+        """Mode of operation 0 (none), as a drive powers up: not configured yet."""
+        return self.answered and self.mode == 0
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["matches"] = self.matches
+        d["ready"] = self.ready
+        d["power_up"] = self.power_up
         return d
 
 
@@ -99,7 +115,12 @@ def scan_nodes(master: Cia402Master, timeout_s: float = 1.0) -> list[NodeScan]:
         for e in master.setup.expectations(od, nid):
             got = read(e.index, e.subindex)
             if got is not None and int(got) != e.value:
-                scan.mismatches.append(
-                    f"0x{e.index:04X}:{e.subindex:02X} {e.purpose}: is 0x{int(got):X}, driver sets 0x{e.value:X}")
+                if e.configured:
+                    scan.mismatches.append(
+                        f"0x{e.index:04X}:{e.subindex:02X} {e.purpose}: is 0x{int(got):X}, driver sets 0x{e.value:X}")
+                else:
+                    text = f"0x{e.index:04X}:{e.subindex:02X} {e.purpose}: is 0x{int(got):X}, driver needs 0x{e.value:X}"
+                    scan.mismatches.append(text)
+                    scan.incompatible.append(text)
         del read
     return out

@@ -43,6 +43,8 @@ class Expectation:
     subindex: int
     value: int
     purpose: str
+    #: the master writes it at configuration (False: a property of the drive it only checks)
+    configured: bool = True
 
 
 @dataclass(frozen=True)
@@ -104,7 +106,7 @@ class DriveSetup:
 
     def expectations(self, od: DriveDictionary, node_id: int) -> list[Expectation]:
         """Every object value a configured drive should hold (``edcal scan`` compares them)."""
-        out = [Expectation(*DEVICE_TYPE, 0x0002_0192, "device type: CiA 402 servo drive")]
+        out = [Expectation(*DEVICE_TYPE, 0x0002_0192, "device type: CiA 402 servo drive", configured=False)]
         out += self.parameter_writes(od)
         out.append(Expectation(*MODE_DISPLAY, self.mode, "mode of operation display"))
         out.append(Expectation(*HEARTBEAT_MS, self.heartbeat_ms, "producer heartbeat time [ms]"))
