@@ -119,3 +119,22 @@ def test_a_narrow_terminal_drops_the_least_important_scan_columns_not_the_names(
     narrow = fit_columns([row], 80)
     assert narrow[:4] == ["node", "matches", "CiA 402 state", "mode"] and "heard" not in narrow
     assert fit_columns([row], 20) == ["node", "matches", "CiA 402 state"]
+
+
+def test_drive_profile_from_an_eds_writes_a_valid_profile_or_says_what_the_drive_lacks(tmp_path, capsys):
+    import re
+
+    from edcal.cli import main
+
+    out = tmp_path / "mine.toml"
+    assert main(["drive-profile", "--eds", str(data_dir() / "cia402_standard_drive.eds"), "--write", str(out)]) == 0
+    mine = load_profile(str(out))
+    assert mine.setup(100) == load_profile("cia402-standard").setup(100)
+    text = (data_dir() / "cia402_standard_drive.eds").read_text()
+    lacking = tmp_path / "lacking.eds"
+    lacking.write_text(re.sub(r"(?ms)^\[6076\].*?(?=^\[)", "", text).replace("29=0x6076\n", ""))
+    capsys.readouterr()
+    assert main(["drive-profile", "--eds", str(lacking), "--json"]) == 1
+    result = json.loads(capsys.readouterr().out)
+    assert result["usable"] is False and any(t.startswith("0x6076:00") for t in result["lacks"])
+    assert main(["drive-profile", "--eds", str(tmp_path / "none.eds")]) == 2

@@ -328,3 +328,128 @@ def _check(kind: str, raw: Any) -> tuple[Any, str | None]:
     except ValueError as exc:
         return None, str(exc)
     raise AssertionError(kind)
+
+
+# ---------------------------------------------------------------------- from a drive's EDS
+
+#: What a drive needs for the master, beyond the PDOs: (key, why), checked in the EDS.
+_REQUIRED = (
+    ((0x1000, 0), "device type (the master checks for CiA 402)"),
+    ((0x1006, 0), "communication cycle period (the master writes the control period)"),
+    ((0x1017, 0), "producer heartbeat time (the master watches every drive's heartbeat)"),
+    ((0x6040, 0), "controlword (mapped in the command RPDO)"),
+    ((0x6041, 0), "statusword (mapped in the status TPDO)"),
+    ((0x6060, 0), "modes of operation (the master sets 10, cyclic synchronous torque)"),
+    ((0x6061, 0), "modes of operation display"),
+    ((0x6064, 0), "position actual value (mapped in the feedback TPDO)"),
+    ((0x606C, 0), "velocity actual value (mapped in the feedback TPDO)"),
+)
+#: Supported drive modes 0x6502, bit 7 + 3: cyclic synchronous torque (CiA 402, mode 10).
+CST_BIT = 1 << 9
+
+
+@dataclass
+class EdsReport:
+    """What ``edcal drive-profile --eds`` found: the profile's text (None when the drive lacks
+    what the master needs), what the drive lacks, and notes on optional objects."""
+
+    eds: str
+    toml: str | None
+    lacks: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def profile_from_eds(eds: str | Path, name: str | None = None) -> EdsReport:
+    """A profile for the drive of ``eds`` (the standard target torque 0x6071 per mille of
+    0x6076), and what the drive lacks for it."""
+    path = Path(eds)
+    if not path.is_file():
+        raise ProfileError(f"--eds {eds}: no such file")
+    try:
+        od = DriveDictionary.from_eds(path.resolve())
+    except Exception as exc:  # canopen's parser raises what the file provokes
+        raise ProfileError(f"--eds {eds}: not a readable EDS/DCF ({exc})") from None
+    rep = EdsReport(str(path.resolve()), None)
+    for key, why in _REQUIRED:
+        if od.get(*key) is None:
+            rep.lacks.append(f"{key_text(key)} {why}")
+    for key in ((0x6040, 0), (0x6041, 0), (0x6064, 0), (0x606C, 0), TARGET_TORQUE_PERMILLE):
+        e = od.get(*key)
+        if e is not None and not e.pdo_mappable:
+            rep.lacks.append(f"{key_text(key)} ({e.name}) is not PDO-mappable")
+    torque = od.get(*TARGET_TORQUE_PERMILLE)
+    if torque is None:
+        rep.lacks.append(f"{key_text(TARGET_TORQUE_PERMILLE)} target torque: no torque command object (give a "
+                         "manufacturer object in 'command.mapping' with torque_unit \"micro N m\" if the drive has one)")
+    elif torque.data_type != INTEGER16:
+        rep.lacks.append(f"{key_text(TARGET_TORQUE_PERMILLE)} target torque is {torque.type_name}, not INTEGER16")
+    if od.get(*RATED_TORQUE_MNM) is None:
+        rep.lacks.append(f"{key_text(RATED_TORQUE_MNM)} motor rated torque (the unit of 0x6071)")
+    for number, comm, mapping in ((1, 0x1400, 0x1600), (1, 0x1800, 0x1A00), (2, 0x1800, 0x1A00)):
+        kind = "RPDO" if comm == 0x1400 else "TPDO"
+        if not od.has_index(comm + number - 1) or not od.has_index(mapping + number - 1):
+            rep.lacks.append(f"{kind}{number} (0x{comm + number - 1:04X}/0x{mapping + number - 1:04X})")
+    modes = od.get(0x6502, 0)
+    if modes is None:
+        rep.notes.append("0x6502 supported drive modes absent: cannot tell from the EDS whether mode 10 "
+                         "(cyclic synchronous torque) is supported")
+    elif isinstance(modes.default, int) and modes.default and not modes.default & CST_BIT:
+        rep.lacks.append(f"0x6502 supported drive modes 0x{modes.default:08X}: no cyclic synchronous torque (bit 9)")
+    enc = od.get(0x608F, 1)
+    if enc is not None:
+        rep.notes.append(f"0x608F:01 encoder increments {enc.default} per 0x608F:02 revolutions "
+                         f"{getattr(od.get(0x608F, 2), 'default', '?')} (motor side): the robot description's "
+                         "counts_per_rev must be the increments per joint revolution")
+    for key, text in (((0x6091, 1), "gear ratio 0x6091"), ((0x60A9, 0), "SI unit velocity 0x60A9"),
+                      ((0x6092, 1), "feed constant 0x6092")):
+        if od.get(*key) is not None:
+            rep.notes.append(f"{text} present: leave it at its default so 0x6064/0x606C are in encoder increments (/s)")
+    if od.get(0x60B2, 0) is not None:
+        rep.notes.append("0x60B2 torque offset present (not mapped: the master sends the whole torque in 0x6071)")
+    if od.get(0x6007, 0) is not None:
+        rep.notes.append("0x6007 abort connection option code present: set it with the drive's tool to fault on a lost master")
+    rep.notes.append("the drive's RPDO/SYNC watchdogs are manufacturer objects: the profile sets none ('watchdog.object' = \"none\")")
+    if rep.lacks:
+        return rep
+    rep.toml = _PROFILE_TEMPLATE.format(name=name or path.stem, eds=rep.eds.replace("\\", "/"),
+                                        product=od.device_info.get("product_name") or path.stem)
+    profile_from_dict(tomllib.loads(rep.toml), f"<profile of {path.name}>")  # what we write must load
+    return rep
+
+
+_PROFILE_TEMPLATE = '''# Drive profile written by `edcal drive-profile --eds` for {product}.
+# Check every value against the drive's manual; the format is that of drivers/data/edcal-vendor.toml.
+
+name = "{name}"
+description = "{product}: target torque 0x6071 in per mille of the rated torque 0x6076"
+eds = {{ value = "{eds}", source = "eds" }}
+
+[command]
+rpdo = {{ value = 1, source = "cia301", note = "RPDO1, COB-ID 0x200 + node id" }}
+transmission = {{ value = 1, source = "cia402", note = "synchronous: applied at the next SYNC" }}
+mapping = {{ value = ["0x6040:00", "0x6071:00"], source = "eds", note = "controlword, target torque [per mille of 0x6076]" }}
+torque_unit = {{ value = "per mille of rated torque", source = "cia402" }}
+rated_torque = {{ value = "0x6076:00", unit = "mN m", source = "cia402", note = "read from each drive at configuration" }}
+
+[status]
+tpdo = {{ value = 1, source = "cia301" }}
+transmission = {{ value = 255, source = "cia301", note = "event-driven: sent when the statusword changes" }}
+mapping = {{ value = ["0x6041:00"], source = "cia402" }}
+
+[feedback]
+tpdo = {{ value = 2, source = "cia301" }}
+transmission = {{ value = 1, source = "cia402", note = "every SYNC" }}
+mapping = {{ value = ["0x6064:00", "0x606C:00"], source = "cia402" }}
+increments_per_rev = {{ value = "robot description", unit = "increments/rev", source = "user", note = "or the increments per joint revolution of this drive" }}
+velocity_unit = {{ value = "increments/s", source = "cia402" }}
+
+[communication]
+cob_ids = {{ value = "pre-defined connection set", source = "cia301" }}
+sync = {{ value = true, source = "cia402" }}
+heartbeat_ms = {{ value = 100, unit = "ms", source = "assumed" }}
+
+[watchdog]
+object = {{ value = "none", source = "cia402", note = "no standard object: set the drive's watchdogs with its tool" }}
+rpdo_syncs = {{ value = 10, unit = "SYNC periods", source = "assumed" }}
+lockstep_sync_timeout_ms = {{ value = 1000, unit = "ms", source = "assumed" }}
+'''
