@@ -69,6 +69,8 @@ class JointScaling:
         if rated_torque_mnm is not None:
             self.rated_torque_mnm = np.broadcast_to(np.asarray(rated_torque_mnm, dtype=np.int64), (4,)).copy()
             self.max_torque_per_mille = np.broadcast_to(np.asarray(max_torque_per_mille, dtype=np.int64), (4,)).copy()
+            # Chosen once: the micro N m path stays the one kernel call it always was.
+            self.to_wire = self._to_per_mille_wire
 
     @classmethod
     def from_description(cls, desc, profile=None) -> "JointScaling":
@@ -89,11 +91,11 @@ class JointScaling:
         units.feedback_to_joint(position_counts, velocity_counts, self.counts_per_rev, self.offsets, self.directions, q_out, q_dot_out)
 
     def to_wire(self, torque_nm, out_unm) -> None:
-        if self.rated_torque_mnm is None:
-            units.joint_torque_to_wire(torque_nm, self.directions, out_unm)
-        else:
-            units.joint_torque_to_per_mille_wire(torque_nm, self.directions, self.rated_torque_mnm,
-                                                 self.max_torque_per_mille, out_unm)
+        units.joint_torque_to_wire(torque_nm, self.directions, out_unm)
+
+    def _to_per_mille_wire(self, torque_nm, out_unm) -> None:
+        units.joint_torque_to_per_mille_wire(torque_nm, self.directions, self.rated_torque_mnm,
+                                             self.max_torque_per_mille, out_unm)
 
     def warm_up(self) -> None:
         """Both conversions once: numba loads a kernel on its first call (milliseconds)."""
