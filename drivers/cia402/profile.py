@@ -181,7 +181,7 @@ def profile_from_dict(data: dict, origin: str = "<dict>") -> DriveProfile:
                 if dotted not in _OPTIONAL:
                     problems.append(f"missing '{dotted}'")
                 continue
-            raw, src, err = _unwrap(table[key])
+            raw, src, err = _unwrap(dotted, table[key])
             if err is None:
                 raw, err = _check(kind, raw)
             if err is not None:
@@ -281,18 +281,26 @@ def check_against(p: DriveProfile, od: DriveDictionary, values: dict | None = No
     return out
 
 
-def _unwrap(entry: Any) -> tuple[Any, str, str | None]:
-    if isinstance(entry, dict):
-        extra = set(entry) - {"value", "unit", "source", "note"}
-        if "value" not in entry:
-            return None, "", "an inline table needs a 'value' key"
-        if extra:
-            return None, "", f"unknown keys {sorted(extra)} (allowed: value, unit, source, note)"
-        src = entry.get("source", "user")
-        if src not in SOURCES:
-            return None, "", f"source = {src!r}: must be one of {', '.join(SOURCES)}"
-        return entry["value"], src, None
-    return entry, "user", None
+#: The unit of the keys that have one; a value's ``unit``, when given, must be it.
+_UNITS = {"command.rated_torque": "mN m", "feedback.increments_per_rev": "increments/rev",
+          "communication.heartbeat_ms": "ms", "watchdog.rpdo_syncs": "SYNC periods",
+          "watchdog.lockstep_sync_timeout_ms": "ms"}
+_ENTRY_KEYS = frozenset(("value", "unit", "source", "note"))
+
+
+def _unwrap(dotted: str, entry: Any) -> tuple[Any, str, str | None]:
+    """(value, source, error) of a plain value or a {value, unit, source, note} table whose
+    unit, if given, is the key's (:data:`_UNITS`) and whose source is one of :data:`SOURCES`."""
+    if not isinstance(entry, dict):
+        return entry, "user", None
+    if "value" not in entry or not _ENTRY_KEYS.issuperset(entry):
+        return None, "", f"an inline table has 'value' and optionally {', '.join(sorted(_ENTRY_KEYS - {'value'}))}"
+    unit, want = entry.get("unit", ""), _UNITS.get(dotted, "")
+    if unit and unit != want:
+        return None, "", f"unit = {unit!r}: this key is in {want!r}" if want else f"unit = {unit!r}: this key has no unit"
+    source = entry.get("source", "user")
+    return (entry["value"], source, None) if source in SOURCES else \
+        (None, "", f"source = {source!r}: must be one of {', '.join(SOURCES)}")
 
 
 def _is_int(x: Any) -> bool:
