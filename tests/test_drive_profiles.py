@@ -35,6 +35,7 @@ def test_the_vendor_profile_is_the_default_setup_and_the_standard_one_maps_0x607
     (lambda d: d["command"].update(rpdo=9), "RPDO9"),
     (lambda d: d["communication"].update(sync=False), "'communication.sync' must be true"),
     (lambda d: d["feedback"].update(velocity_unit="rpm"), "'feedback.velocity_unit' 'rpm'"),
+    (lambda d: d["feedback"].update(increments_per_rev=1048576), "'feedback.increments_per_rev' 1048576: must be"),
     (lambda d: d["command"].update(typo=1), "unknown key 'command.typo'"),
     (lambda d: d["communication"].update(heartbeat_ms={"value": 0.1, "unit": "s"}), "'communication.heartbeat_ms' unit = 's': this key is in 'ms'"),
 ])

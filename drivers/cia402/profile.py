@@ -17,7 +17,6 @@ wrong type, a mapping longer than a CAN frame: refused with the object named
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -75,7 +74,8 @@ class DriveProfile:
     torque_unit: str
     #: the rated torque object the per-mille command refers to (None for micro N m)
     rated_torque: tuple[int, int] | None
-    #: encoder increments per joint revolution, or None: the robot description's
+    #: encoder increments per joint revolution; always None: the robot description's (a number
+    #: is refused, so the master, simulate and the emulated encoders share one resolution)
     increments_per_rev: int | None
     velocity_unit: str
     heartbeat_ms: int
@@ -329,10 +329,13 @@ def _check(kind: str, raw: Any) -> tuple[Any, str | None]:
                 return None, "must be a list of object keys such as [\"0x6040:00\", \"0x6071:00\"]"
             return tuple(parse_key(k) for k in raw), None
         if kind == "cpr":
+            # One resolution for the master, simulate and the emulated encoders: the robot
+            # description's, so a profile cannot make them disagree.
             if raw == FROM_DESCRIPTION:
                 return None, None
-            ok = _is_int(raw) and raw > 0 and math.isfinite(raw)
-            return (raw, None) if ok else (None, f"{raw!r}: increments per revolution (> 0) or \"{FROM_DESCRIPTION}\"")
+            return None, (f"{raw!r}: must be \"{FROM_DESCRIPTION}\"; set the increments per joint revolution "
+                          "in the robot description ([joints] counts_per_rev), which the master, simulate and "
+                          "the emulated drives share")
     except ValueError as exc:
         return None, str(exc)
     raise AssertionError(kind)
