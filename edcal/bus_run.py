@@ -204,6 +204,7 @@ def run_over_bus(
         "errors": report.errors,
         "drives_disabled": report.deactivated,
         "sync_watchdog_periods": connection.watchdog_periods(run.config.rate_hz),
+        "drive_profile": connection.profile.name if connection.profile is not None else "edcal-vendor",
         "bus_budget": budget,
         "total_wall_s": wall,
         "pid": os.getpid(),

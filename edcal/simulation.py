@@ -52,5 +52,6 @@ def simulate(
     outcome = loop.run([Phase("track", run.controller, n)])
     if progress is not None:
         progress(outcome.cycles, n)
-    result = result_record(run, outcome.cycles, outcome.wall_s, outcome.stop_reason, {"mode": "in-process"})
+    result = result_record(run, outcome.cycles, outcome.wall_s, outcome.stop_reason, {"mode": "in-process",
+                           "drive_profile": drive_profile.name if drive_profile is not None else "edcal-vendor"})
     return result, run

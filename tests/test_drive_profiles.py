@@ -71,6 +71,7 @@ def test_a_lockstep_run_with_the_standard_drive_reproduces_the_simulation_with_i
     for key in ("rmse_xy_m", "rmse_alpha_deg", "theta_hat", "torque_rms_nm"):
         assert over_bus[key] == in_process[key], key
     assert in_process["torque_rms_nm"] != vendor["torque_rms_nm"]  # the per-mille quantization is there
+    assert over_bus["drive_profile"] == in_process["drive_profile"] == "cia402-standard"
     assert over_bus["stop_reason"] == "completed" and over_bus["drives_disabled"]
     assert stop(emu) == 0
     report = json.loads(emu_report.read_text())
