@@ -37,7 +37,7 @@ def simulate(
 
     ``progress(done, total)`` is called every few thousand cycles and at the end. ``drive_profile``
     (:class:`drivers.cia402.profile.DriveProfile`, None: the EDCAL drive's) sets the quantization
-    of the torque command and the encoders, as over the bus with that profile."""
+    of the torque command, as over the bus with that profile."""
     run = prepare_run(controller, scenario, duration_s, robot, controller_config, rate_hz, keep_records, overrides)
     plant = Plant(run.desc, scenario=scenario, cycle_period_s=run.config.period_s, substeps=plant_substeps)
     hw = InProcessHardware(plant, JointScaling.from_description(run.desc, drive_profile))

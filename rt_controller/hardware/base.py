@@ -75,12 +75,10 @@ class JointScaling:
     @classmethod
     def from_description(cls, desc, profile=None) -> "JointScaling":
         """The scaling of the description's joints; with a ``profile``
-        (:class:`drivers.cia402.profile.DriveProfile`) its encoder resolution and torque unit
-        (per mille: the rated and peak torque the emulated drives report from the description,
-        0x6076 and 0x6072)."""
+        (:class:`drivers.cia402.profile.DriveProfile`) its torque unit (per mille: of the rated
+        torque, with the peak as limit, that the emulated drives report from the description as
+        0x6076 and 0x6072; over the bus, the rated torque each drive reports replaces it)."""
         cpr = desc.joint_counts_per_rev
-        if profile is not None and profile.increments_per_rev is not None:
-            cpr = profile.increments_per_rev
         if profile is None or not profile.per_mille:
             return cls(cpr, desc.joint_offset_counts, desc.joint_direction)
         rated = round(desc.continuous_torque * 1e3)
