@@ -94,6 +94,11 @@ def test_scan_reports_a_fresh_standard_drive_and_a_canopen_master_reads_its_rpdo
     assert result["all_ready"] is True and result["all_match"] is False
     assert all(n["power_up"] and n["mode"] == 0 and any("0x6060" in m for m in n["mismatches"]) for n in result["nodes"])
     assert all(n["product_code"] == 0x04020402 for n in result["nodes"])
+    wrong = subprocess.run([sys.executable, "-m", "edcal", "scan", "--interface", "uvcan", "--channel", uvcan_channel,
+                            "--nodes", "1", "--json", "--timeout", "0.5", "--sdo-timeout", "2"],
+                           capture_output=True, text=True, timeout=60)  # the vendor profile: 0x2071 is missing
+    assert wrong.returncode == 1, wrong.stdout + wrong.stderr
+    assert any(t.startswith("0x2071:00 mapped by the drive profile") for t in json.loads(wrong.stdout)["nodes"][0]["incompatible"])
     with can.Bus(interface="uvcan", channel=uvcan_channel) as bus:
         master = Cia402Master(bus, setup=std.setup(100), eds_path=std.eds, sdo_timeout_s=2.0)
         master.discover(10.0)

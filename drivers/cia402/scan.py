@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from drivers.cia402 import cob
+from drivers.cia402.abort import AbortCode
 from drivers.cia402.errors import SdoAbort
 from drivers.cia402.master import Cia402Master
 from drivers.cia402.objects import DEVICE_NAME, DEVICE_TYPE, IDENTITY, MODE, MODE_DISPLAY, STATUSWORD
@@ -112,6 +113,18 @@ def scan_nodes(master: Cia402Master, timeout_s: float = 1.0) -> list[NodeScan]:
                         entries.append(f"0x{v >> 16:04X}:{(v >> 8) & 0xFF:02X}/{v & 0xFF}")
                 scan.pdos.append(PdoScan(f"{'TPDO' if transmit else 'RPDO'}{n + 1}", raw & cob.COB_ID_MASK_11,
                                          not raw & cob.COB_INVALID, int(tt), entries))
+        # The objects the setup maps must exist on the drive, or configuration fails: another
+        # drive profile is needed (a standard drive has no manufacturer torque object).
+        setup = master.setup
+        for key in sorted({k for pdo in (*setup.rpdos.values(), *setup.tpdos.values()) for k in pdo.mapping}):
+            try:
+                master.sdo_read(nid, *key)
+            except SdoAbort as exc:
+                if exc.code in (AbortCode.OBJECT_DOES_NOT_EXIST, AbortCode.SUBINDEX_DOES_NOT_EXIST):
+                    scan.mismatches.append(f"0x{key[0]:04X}:{key[1]:02X} mapped by the drive profile: the drive lacks it")
+                    scan.incompatible.append(scan.mismatches[-1] + " (choose the drive's profile: --drive-profile)")
+                elif exc.code != AbortCode.READ_OF_WRITE_ONLY:
+                    scan.errors.append(str(exc))
         for e in master.setup.expectations(od, nid):
             got = read(e.index, e.subindex)
             if got is not None and int(got) != e.value:
