@@ -32,7 +32,7 @@ def register(subparsers) -> None:
         "emulate", help="emulate the four CiA 402 drives and the robot on a CAN bus",
         description=textwrap.fill(
             "Answer on a CAN bus exactly like the Dual-V's four servo drives (CANopen CiA 301 + "
-            "CiA 402, node ids 1..4, object dictionary from drivers/data/edcal_drive.eds, ratings "
+            "CiA 402, node ids 1..4, object dictionary from the EDS of --drive-profile, drivers/data/edcal_drive.eds by default, ratings "
             "from the robot description) and integrate the robot's dynamics. With --lockstep the "
             "plant's time advances one cycle period per SYNC, so a run is deterministic whatever "
             "the machine's speed. Without it the plant's time follows the wall clock: each SYNC "
