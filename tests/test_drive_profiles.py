@@ -86,6 +86,8 @@ def test_scan_reports_a_fresh_standard_drive_and_a_canopen_master_reads_its_rpdo
 
     std = load_profile("cia402-standard")
     start_emulator(processes, "uvcan", uvcan_channel, tmp_path, "--drive-profile", "cia402-standard")
+    with can.Bus(interface="uvcan", channel=uvcan_channel) as bus:  # up (discovery is read-only too)
+        Cia402Master(bus, setup=std.setup(100), eds_path=std.eds).discover(30.0)
     scan = subprocess.run([sys.executable, "-m", "edcal", "scan", "--interface", "uvcan", "--channel", uvcan_channel,
                            "--drive-profile", "cia402-standard", "--json", "--timeout", "2", "--sdo-timeout", "2"],
                           capture_output=True, text=True, timeout=60)
