@@ -12,6 +12,7 @@ import argparse
 import importlib
 import os
 import pkgutil
+import re
 import sys
 
 from edcal import commands as _commands_pkg
@@ -49,8 +50,24 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+#: a negative number, or a comma-separated list that starts with one ("-40,-100,0")
+_NEGATIVE_VALUE = re.compile(r"^-\.?\d[\d.,eE+-]*$")
+
+
+def join_negative_values(argv: list[str]) -> list[str]:
+    """``--pose -40,-100,0`` as ``--pose=-40,-100,0``: argparse takes a value that starts with
+    '-' and is not a plain number for an option, and a negative pose is the natural input."""
+    out: list[str] = []
+    for tok in argv:
+        if out and _NEGATIVE_VALUE.match(tok) and out[-1].startswith("--") and "=" not in out[-1]:
+            out[-1] = f"{out[-1]}={tok}"
+        else:
+            out.append(tok)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+    argv = join_negative_values(sys.argv[1:] if argv is None else list(argv))
     parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     try:

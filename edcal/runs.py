@@ -112,7 +112,8 @@ def result_record(run: PreparedRun, cycles: int, wall_s: float, stop_reason: str
 
 
 def write_json(path: str | None, data) -> None:
-    """Write ``data`` as JSON to ``path`` ('-' = stdout), creating parent folders."""
+    """Write ``data`` as JSON to ``path`` ('-' = stdout), creating parent folders; the file
+    appears whole or not at all (written beside it, then renamed over it)."""
     if path is None:
         return
     text = json.dumps(data, indent=2, default=_jsonable)
@@ -120,10 +121,14 @@ def write_json(path: str | None, data) -> None:
         print(text)
         return
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(text + "\n")
-    tmp.replace(p)
+    tmp = p.with_name(p.name + ".tmp")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(text + "\n")
+        tmp.replace(p)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise UserError(f"cannot write the results to {path}: {exc.strerror or exc}; give another --json path") from exc
 
 
 def _jsonable(x):

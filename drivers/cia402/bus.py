@@ -9,6 +9,9 @@ from drivers.cia402.errors import BusError
 
 def open_bus(interface: str, channel: str, **kwargs) -> can.BusABC:
     """``can.Bus(interface=..., channel=...)`` with a :class:`BusError` a user can act on."""
+    if channel is None and interface is not None and not _configured_channel(interface):
+        raise BusError(f"no CAN channel for interface '{interface}': give --channel (e.g. vcan0, can0), or set one in "
+                       "python-can's configuration (CAN_CHANNEL, ~/.canrc)")
     try:
         return can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
@@ -16,3 +19,11 @@ def open_bus(interface: str, channel: str, **kwargs) -> can.BusABC:
             f"cannot open CAN interface '{interface}' channel '{channel}': {exc}. Check the "
             "interface name (python-can's: socketcan, uvcan, virtual, ...) and that the channel "
             "exists (e.g. 'ip link show vcan0' for SocketCAN).") from exc
+
+
+def _configured_channel(interface: str) -> bool:
+    """Whether python-can's configuration (environment, configuration file) names a channel."""
+    try:
+        return can.util.load_config(config={"interface": interface}).get("channel") is not None
+    except (can.CanInterfaceNotImplementedError, ValueError, OSError):
+        return False

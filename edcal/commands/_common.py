@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import tempfile
+from pathlib import Path
 
 from rich.console import Console
 
@@ -30,6 +33,41 @@ def positive_float(text: str) -> float:
     if not v > 0 or v != v or v == float("inf"):
         raise argparse.ArgumentTypeError(f"{text!r} must be a positive number")
     return v
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
+    return v
+
+
+def json_output_path(text: str) -> str:
+    """``--json PATH``: '-' (standard output) or a file that can be written, checked before
+    anything runs, so that a run's results are never lost to a bad path at its end."""
+    if text == "-":
+        return text
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory: give a file name, e.g. {os.path.join(text, 'results.json')}")
+    parent = path.parent if str(path.parent) else Path(".")
+    if parent.exists():
+        try:  # the only sure test that a file can be made there (permissions, read-only or special file systems)
+            with tempfile.NamedTemporaryFile(dir=parent, prefix=".edcal-probe-"):
+                pass
+        except OSError as exc:
+            raise argparse.ArgumentTypeError(f"cannot write {text!r}: {exc.strerror or exc} in {parent}") from None
+    else:
+        # created when the results are written; its nearest existing ancestor must be writable
+        ancestor = parent
+        while not ancestor.exists():
+            ancestor = ancestor.parent
+        if not ancestor.is_dir() or not os.access(ancestor, os.W_OK):
+            raise argparse.ArgumentTypeError(f"cannot write {text!r}: {ancestor} is not a folder this user can write to")
+    return text
 
 
 def console(stderr: bool = False) -> Console:

@@ -25,7 +25,7 @@ from rich.table import Table
 
 from edcal.bus_run import BusConnection, RealtimeHost, run_over_bus
 from edcal.children import Child, edcal_argv
-from edcal.commands._common import console, positive_float
+from edcal.commands._common import console, json_output_path, positive_float
 from edcal.runs import RunRequest, write_json
 from host.stall_probe import floor_from_gaps, probe_cpus, union_of_gaps
 from rt_controller.lifecycle import LifecycleOptions
@@ -37,7 +37,7 @@ def register(sub) -> None:
     p.add_argument("--lockstep-duration", type=positive_float, default=2.0, metavar="S", help="simulated seconds of the lock-step run (default 2)")
     p.add_argument("--floor-duration", type=positive_float, default=2.0, metavar="S", help="seconds of each stall-floor probe (default 2)")
     p.add_argument("--controller", choices=("pd", "dcal", "edcal"), default="edcal")
-    p.add_argument("--json", metavar="PATH", help="write the numbers as JSON ('-' for stdout)")
+    p.add_argument("--json", metavar="PATH", type=json_output_path, help="write the numbers as JSON ('-' for stdout)")
     p.set_defaults(func=run)
 
 

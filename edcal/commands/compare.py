@@ -6,7 +6,7 @@ import argparse
 
 from rich.table import Table
 
-from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
+from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, json_output_path, positive_float
 from edcal.commands.simulate import recording_meta, results_table, simulate_with_progress
 from edcal.runs import DEFAULT_DURATION_S, write_json
 from plant_emulator.identification import effective_platform_parameters
@@ -33,7 +33,7 @@ def register(sub) -> None:
     p.add_argument("--scenario", choices=("nominal", "payload"), default="nominal", help="default: nominal")
     p.add_argument("--duration", type=positive_float, default=DEFAULT_DURATION_S, metavar="S", help="seconds (default: 20)")
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate (default: 10 kHz)")
-    p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-' for stdout)")
+    p.add_argument("--json", metavar="PATH", type=json_output_path, help="write the results as JSON ('-' for stdout)")
     p.add_argument("--plots", metavar="DIR", help="write PNG figures like the paper's Figs. 6-9 and a markdown table into DIR")
     add_robot_argument(p)
     add_controller_config_argument(p)

@@ -18,7 +18,7 @@ from pathlib import Path
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from edcal.children import Child, edcal_argv, free_tcp_port, stop_all
-from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
+from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, json_output_path, positive_float, positive_int
 from edcal.commands.run import print_timing
 from edcal.commands.simulate import results_table
 from edcal.runs import RunRequest, write_json
@@ -41,10 +41,10 @@ def register(sub) -> None:
     p.add_argument("--scenario", choices=("nominal", "payload"), default="nominal", help="default: nominal")
     p.add_argument("--rrd", metavar="PATH", default=DEFAULT_RRD, help=f"Rerun recording to write (default: {DEFAULT_RRD})")
     p.add_argument("--no-rrd", action="store_true", help="do not record telemetry")
-    p.add_argument("--json", metavar="PATH", help="write the results (the keys of `edcal run`) as JSON ('-' for stdout)")
+    p.add_argument("--json", metavar="PATH", type=json_output_path, help="write the results (the keys of `edcal run`) as JSON ('-' for stdout)")
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate (default: 10 kHz)")
     p.add_argument("--lockstep", action="store_true", help="run in lock-step instead of real time")
-    p.add_argument("--max-missing-feedback", type=int, default=DEMO_MAX_MISSING, metavar="N",
+    p.add_argument("--max-missing-feedback", type=positive_int, default=DEMO_MAX_MISSING, metavar="N",
                    help=f"stop after N cycles in a row without complete feedback (default {DEMO_MAX_MISSING}, 100 ms: this machine stalls a process "
                         "for milliseconds at times; `edcal run` defaults to 10)")
     p.add_argument("--sync-watchdog-ms", type=positive_float, default=DEMO_WATCHDOG_MS, metavar="MS",

@@ -13,7 +13,7 @@ from rich.table import Table
 from dualv.description import load_description
 from edcal.bus_run import BusConnection, RealtimeHost, check_bus_budget, parse_groups, run_over_bus, split_channels
 from drivers.cia402.profile import DEFAULT_PROFILE, load_profile
-from edcal.commands._common import add_controller_config_argument, add_drive_profile_argument, add_robot_argument, console, positive_float
+from edcal.commands._common import add_controller_config_argument, add_drive_profile_argument, add_robot_argument, console, json_output_path, positive_float, positive_int
 from edcal.commands.bus_budget import parse_bitrate
 from edcal.commands.simulate import progress_bar, results_table
 from edcal.commissioning import run_torque_off as commission
@@ -59,7 +59,7 @@ def register(sub) -> None:
     p.add_argument("--torque-off", action="store_true",
                    help="commissioning: configure and start the drives but never enable them or send a torque; read the encoders, "
                         "print the pose once a second and publish telemetry, so you can move the robot by hand and watch the model follow")
-    p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-' for stdout)")
+    p.add_argument("--json", metavar="PATH", type=json_output_path, help="write the results as JSON ('-' for stdout)")
     p.add_argument("--discover-timeout", type=positive_float, default=10.0, metavar="S", help="wait this long for the four drives to answer (default 10 s)")
     add_robot_argument(p)
     add_drive_profile_argument(p)
@@ -68,7 +68,7 @@ def register(sub) -> None:
     rt.add_argument("--cpu", type=int, metavar="N", help="pin the controller to CPU N")
     rt.add_argument("--rt-priority", type=int, metavar="P", help="SCHED_FIFO priority (only with RT throttling off; see edcal doctor)")
     rt.add_argument("--overrun-policy", choices=POLICIES, default="skip", help="after an overrun: skip to the next deadline (default) or catch up")
-    rt.add_argument("--max-missing-feedback", type=int, default=10, metavar="N", help="stop after N cycles in a row without complete feedback (default 10)")
+    rt.add_argument("--max-missing-feedback", type=positive_int, default=10, metavar="N", help="stop after N cycles in a row without complete feedback (default 10)")
     rt.add_argument("--ramp", type=positive_float, default=0.2, metavar="S", help="torque ramp-down at the end or on a stop (default 0.2 s)")
     rt.add_argument("--sync-watchdog-ms", type=positive_float, default=None, metavar="MS",
                     help="configure the drives to fault after MS without a SYNC (default: 10 periods, 1 ms at 10 kHz, as a drive ships; "

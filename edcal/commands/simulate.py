@@ -8,7 +8,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from drivers.cia402.profile import DEFAULT_PROFILE, load_profile
-from edcal.commands._common import add_controller_config_argument, add_drive_profile_argument, add_robot_argument, console, positive_float
+from edcal.commands._common import add_controller_config_argument, add_drive_profile_argument, add_robot_argument, console, json_output_path, positive_float
 from edcal.runs import DEFAULT_DURATION_S, write_json
 from edcal.simulation import simulate
 from tools.recording import write_rrd
@@ -29,7 +29,7 @@ def register(sub) -> None:
     p.add_argument("--scenario", choices=("nominal", "payload"), default="nominal", help="default: nominal")
     p.add_argument("--duration", type=positive_float, default=DEFAULT_DURATION_S, metavar="S", help="seconds (default: 20)")
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate (default: the configuration's, 10 kHz)")
-    p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-' for stdout)")
+    p.add_argument("--json", metavar="PATH", type=json_output_path, help="write the results as JSON ('-' for stdout)")
     p.add_argument("--rrd", metavar="PATH", help="also write a Rerun recording of every cycle")
     add_robot_argument(p)
     add_controller_config_argument(p)

@@ -19,7 +19,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from edcal.commands._common import add_controller_config_argument, positive_float
+from edcal.commands._common import add_controller_config_argument, json_output_path, positive_float
 from edcal.runs import write_json
 from edcal.simulation import simulate
 from rt_controller.config import CONTROLLERS
@@ -35,7 +35,7 @@ def register(sub) -> None:
                    help="configuration key and values to sweep (repeatable); adaptation.gain takes diagonals as K1:K2, "
                         "e.g. adaptation.gain=1:0.02,10:0.2")
     add_controller_config_argument(p)
-    p.add_argument("--json", metavar="PATH", help="write the rows as JSON ('-' for stdout)")
+    p.add_argument("--json", metavar="PATH", type=json_output_path, help="write the rows as JSON ('-' for stdout)")
     p.set_defaults(func=run)
 
 
