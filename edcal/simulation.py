@@ -11,6 +11,7 @@ from typing import Callable
 
 from edcal.runs import PreparedRun, prepare_run, result_record
 from plant_emulator.plant import Plant
+from plant_emulator.profile import PlantProfile, load_profile
 from rt_controller.cycle import Phase
 from rt_controller.hardware.base import JointScaling
 from rt_controller.hardware.inprocess import InProcessHardware
@@ -31,12 +32,16 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     plant_substeps: int = 1,
     overrides: dict | None = None,
+    plant_profile: str | PlantProfile | None = None,
 ) -> tuple[dict, PreparedRun]:
     """Run one scenario in process. Returns (result record, the prepared run with its records).
 
-    ``progress(done, total)`` is called every few thousand cycles and at the end."""
+    ``progress(done, total)`` is called every few thousand cycles and at the end.
+    ``plant_profile``: the emulated plant's error sources (a shipped name, a path or a loaded
+    profile; None: ``ideal``); the controller never sees it."""
+    profile = plant_profile if isinstance(plant_profile, PlantProfile) else load_profile(plant_profile)
     run = prepare_run(controller, scenario, duration_s, robot, controller_config, rate_hz, keep_records, overrides)
-    plant = Plant(run.desc, scenario=scenario, cycle_period_s=run.config.period_s, substeps=plant_substeps)
+    plant = Plant(run.desc, scenario=scenario, cycle_period_s=run.config.period_s, substeps=plant_substeps, profile=profile)
     hw = InProcessHardware(plant, JointScaling.from_description(run.desc))
     n = run.trajectory.n_samples
     on_cycle = None
@@ -49,5 +54,5 @@ def simulate(
     outcome = loop.run([Phase("track", run.controller, n)])
     if progress is not None:
         progress(outcome.cycles, n)
-    result = result_record(run, outcome.cycles, outcome.wall_s, outcome.stop_reason, {"mode": "in-process"})
+    result = result_record(run, outcome.cycles, outcome.wall_s, outcome.stop_reason, {"mode": "in-process", "plant_profile": profile.summary()})
     return result, run

@@ -39,6 +39,7 @@ class EmulatorOptions:
     plant: str = "robot"
     scenario: str = "nominal"
     robot: str | None = None  # robot description TOML (None: the shipped one)
+    plant_profile: str | None = None  # robot plant: a shipped profile's name or a path (None: ideal)
     cycle_period_us: int = 100
     substeps: int = 1  # robot plant: integration sub-steps per cycle period
     #: after each frame, poll without sleeping this long (< 0: always; None: the mode's default)
@@ -124,7 +125,8 @@ def build_plant(options: EmulatorOptions):
         raise UserError(f"--nodes: the robot plant has 4 joints, got {n} node ids; use --plant bench")
     if options.robot is not None and not Path(options.robot).is_file():
         raise UserError(f"--robot {options.robot}: no such file")
-    return build_robot_plant(options.robot, options.scenario, options.cycle_period_s, substeps=options.substeps)
+    return build_robot_plant(options.robot, options.scenario, options.cycle_period_s, profile=options.plant_profile,
+                             substeps=options.substeps)
 
 
 def build(options: EmulatorOptions, open_bus: Callable[[], can.BusABC]) -> EmulatorSetup:

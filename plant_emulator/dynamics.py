@@ -40,6 +40,7 @@ import numpy as np
 from numba import njit
 
 from dualv import kinematics as kin
+from plant_emulator import profile as prof
 
 # Layout of the flat plant-parameter array.
 PP_J_CRANK_GROUP = 0  # inertia of rotor + crank + counter-mass about the joint axis [kg m^2]
@@ -100,13 +101,36 @@ def _solve3(m, rhs, out):
 
 
 @njit(cache=True)
-def mass_matrix_and_forces(geo, pp, pose, pose_dot, joint_torque, mass, force, q_out, q_dot_out):
+def profile_joint_torque(pr, i, q, q_dot, drive_torque):
+    """Torque on joint i's crank group from its motor and bearing with a plant profile
+    (docs/plant-profiles.md): the drive's torque with its ripple, minus friction (Coulomb by
+    direction, Stribeck breakaway, viscous), plus cogging [N m].
+
+        Gamma_i (1 + r sin(n_r q + phi_r)) + A sin(n_c q + phi_c)
+          - [(c_dir + s exp(-(q_dot/v_st)^2)) tanh(q_dot/v_s) + b q_dot]
+    """
+    coulomb = pr[prof.PR_COULOMB_POS + i] if q_dot >= 0.0 else pr[prof.PR_COULOMB_NEG + i]
+    v = q_dot / pr[prof.PR_STRIBECK_V + i]
+    breakaway = coulomb + pr[prof.PR_STRIBECK_T + i] * math.exp(-v * v)
+    friction = breakaway * math.tanh(q_dot / pr[prof.PR_SMOOTHING + i]) + pr[prof.PR_VISCOUS + i] * q_dot
+    ripple = 1.0 + pr[prof.PR_RIP_F + i] * math.sin(pr[prof.PR_RIP_N + i] * q + pr[prof.PR_RIP_PHASE + i])
+    cogging = pr[prof.PR_COG_A + i] * math.sin(pr[prof.PR_COG_N + i] * q + pr[prof.PR_COG_PHASE + i])
+    return drive_torque * ripple + cogging - friction
+
+
+@njit(cache=True)
+def mass_matrix_and_forces(geo, pp, pose, pose_dot, joint_torque, mass, force, q_out, q_dot_out, pr=None):
     """Assemble M(X) (3 x 3) and the right-hand side Jm^T(Gamma - friction) + Q_g - h (3,).
 
     ``joint_torque`` is the torque the drives apply (N m, 4). Also returns, in ``q_out`` and
     ``q_dot_out``, the joint positions and velocities at this state. Returns False when the
-    pose is outside the reachable workspace (the caller stops integrating).
+    pose is outside the reachable workspace (the caller stops integrating). ``pr``: a plant
+    profile's array (:mod:`plant_emulator.profile`); with its dynamics flag off (or None) the
+    description's friction and crank-group inertia, operation for operation.
     """
+    profiled = False
+    if pr is not None:
+        profiled = pr[prof.PR_DYNAMICS_ON] != 0.0
     l1 = geo[kin.GEO_L1]
     l2 = geo[kin.GEO_L2]
     hp = geo[kin.GEO_HALF_PLATFORM]
@@ -174,6 +198,8 @@ def mass_matrix_and_forces(geo, pp, pose, pose_dot, joint_torque, mass, force, q
         bby = l1 * cq * b - l1 * sq * qd * qd
 
         # --- crank group: rotation about A_i, w = q_dot_i
+        if profiled:
+            j_cg = pr[prof.PR_J_CRANK_GROUP + i]
         jrow0 = j0
         jrow1 = j1
         jrow2 = j2
@@ -184,9 +210,12 @@ def mass_matrix_and_forces(geo, pp, pose, pose_dot, joint_torque, mass, force, q
         mass[1, 2] += j_cg * jrow1 * jrow2
         mass[2, 2] += j_cg * jrow2 * jrow2
         # net joint torque: actuator - friction + gravity on the crank group - crank inertia bias
-        friction = coulomb * math.tanh(qd / v_s) + viscous * qd
         tau_g = crank_moment * (-sq * gx + cq * gy)
-        tau = joint_torque[i] - friction + tau_g - j_cg * b
+        if profiled:
+            tau = profile_joint_torque(pr, i, qi, qd, joint_torque[i]) + tau_g - j_cg * b
+        else:
+            friction = coulomb * math.tanh(qd / v_s) + viscous * qd
+            tau = joint_torque[i] - friction + tau_g - j_cg * b
         force[0] += jrow0 * tau
         force[1] += jrow1 * tau
         force[2] += jrow2 * tau
@@ -235,9 +264,9 @@ def mass_matrix_and_forces(geo, pp, pose, pose_dot, joint_torque, mass, force, q
 
 
 @njit(cache=True)
-def acceleration(geo, pp, pose, pose_dot, joint_torque, out, mass, force, q, q_dot):
+def acceleration(geo, pp, pose, pose_dot, joint_torque, out, mass, force, q, q_dot, pr=None):
     """X_ddot of the full model into ``out`` (scratch: mass 3x3, force 3, q 4, q_dot 4)."""
-    ok = mass_matrix_and_forces(geo, pp, pose, pose_dot, joint_torque, mass, force, q, q_dot)
+    ok = mass_matrix_and_forces(geo, pp, pose, pose_dot, joint_torque, mass, force, q, q_dot, pr)
     if not ok:
         return False
     _solve3(mass, force, out)
@@ -270,14 +299,14 @@ def potential_energy(geo, pp, pose):
 
 
 @njit(cache=True)
-def total_energy(geo, pp, pose, pose_dot):
-    """E = 1/2 X_dot^T M(X) X_dot + V(X) [J]."""
+def total_energy(geo, pp, pose, pose_dot, pr=None):
+    """E = 1/2 X_dot^T M(X) X_dot + V(X) [J] (``pr``: a plant profile's inertia errors)."""
     mass = np.empty((3, 3))
     force = np.empty(3)
     q = np.empty(4)
     qd = np.empty(4)
     zero = np.zeros(4)
-    mass_matrix_and_forces(geo, pp, pose, pose_dot, zero, mass, force, q, qd)
+    mass_matrix_and_forces(geo, pp, pose, pose_dot, zero, mass, force, q, qd, pr)
     t = 0.0
     for r in range(3):
         for c in range(3):

@@ -28,6 +28,8 @@ from dualv import kinematics as kin
 from dualv.description import RobotDescription, load_description
 from drivers import units
 from plant_emulator import dynamics as dyn
+from plant_emulator import profile as prof
+from plant_emulator.profile import PlantProfile, load_profile
 
 # Layout of the float state array.
 ST_POSE = 0  # X (3)
@@ -76,7 +78,7 @@ def _torque_at(cmd, actual0, lag, s, out):
 
 
 @njit(cache=True)
-def rk4_step(geo, pp, state, h, t0_in_period, lag, work):
+def rk4_step(geo, pp, state, h, t0_in_period, lag, work, pr):
     """One RK4 step of length ``h`` of (X, X_dot) in ``state``; the lagged torque starts from
     ``work[0]`` (4,) at ``t0_in_period`` seconds after the last command change. Returns False
     if the mechanism leaves the reachable workspace."""
@@ -97,27 +99,27 @@ def rk4_step(geo, pp, state, h, t0_in_period, lag, work):
     v0 = state[ST_POSE_DOT : ST_POSE_DOT + 3]
     # k1
     _torque_at(cmd, tau0, lag, t0_in_period, tau)
-    if not dyn.acceleration(geo, pp, x0, v0, tau, k1v[:3], mass, force[:3], q, qd):
+    if not dyn.acceleration(geo, pp, x0, v0, tau, k1v[:3], mass, force[:3], q, qd, pr):
         return False
     # k2
     for j in range(3):
         pose[j] = x0[j] + 0.5 * h * v0[j]
         pose_dot[j] = v0[j] + 0.5 * h * k1v[j]
     _torque_at(cmd, tau0, lag, t0_in_period + 0.5 * h, tau)
-    if not dyn.acceleration(geo, pp, pose[:3], pose_dot[:3], tau, k2v[:3], mass, force[:3], q, qd):
+    if not dyn.acceleration(geo, pp, pose[:3], pose_dot[:3], tau, k2v[:3], mass, force[:3], q, qd, pr):
         return False
     # k3: position derivative is pose_dot of stage 2
     for j in range(3):
         pose[j] = x0[j] + 0.5 * h * (v0[j] + 0.5 * h * k1v[j])
         pose_dot[j] = v0[j] + 0.5 * h * k2v[j]
-    if not dyn.acceleration(geo, pp, pose[:3], pose_dot[:3], tau, k3v[:3], mass, force[:3], q, qd):
+    if not dyn.acceleration(geo, pp, pose[:3], pose_dot[:3], tau, k3v[:3], mass, force[:3], q, qd, pr):
         return False
     # k4
     for j in range(3):
         pose[j] = x0[j] + h * (v0[j] + 0.5 * h * k2v[j])
         pose_dot[j] = v0[j] + h * k3v[j]
     _torque_at(cmd, tau0, lag, t0_in_period + h, tau)
-    if not dyn.acceleration(geo, pp, pose[:3], pose_dot[:3], tau, k4v[:3], mass, force[:3], q, qd):
+    if not dyn.acceleration(geo, pp, pose[:3], pose_dot[:3], tau, k4v[:3], mass, force[:3], q, qd, pr):
         return False
     # velocities of the stages: v0, v0 + h/2 k1, v0 + h/2 k2, v0 + h k3
     for j in range(3):
@@ -127,15 +129,15 @@ def rk4_step(geo, pp, state, h, t0_in_period, lag, work):
 
 
 @njit(cache=True)
-def integrate(geo, pp, dp, state, duration, work):
+def integrate(geo, pp, dp, state, duration, work, pr):
     """Advance the mechanism by ``duration`` seconds in ``substeps`` equal RK4 steps under
     the active command (lock-step: ``duration`` is one SYNC period)."""
     n = int(dp[DP_SUBSTEPS])
-    return integrate_steps(geo, pp, dp, state, n, duration / n, duration, work)
+    return integrate_steps(geo, pp, dp, state, n, duration / n, duration, work, pr)
 
 
 @njit(cache=True)
-def advance_realtime(geo, pp, dp, state, elapsed, work):
+def advance_realtime(geo, pp, dp, state, elapsed, work, pr):
     """Real time: integrate ``elapsed`` wall seconds in fixed sub-steps of
     period / substeps; what is left of a sub-step is carried to the next call."""
     h = dp[DP_PERIOD] / dp[DP_SUBSTEPS]
@@ -148,11 +150,11 @@ def advance_realtime(geo, pp, dp, state, elapsed, work):
         return state[ST_FAILED] == 0.0
     duration = n * h
     state[ST_SINCE_SAMPLE] += duration
-    return integrate_steps(geo, pp, dp, state, n, h, duration, work)
+    return integrate_steps(geo, pp, dp, state, n, h, duration, work, pr)
 
 
 @njit(cache=True)
-def integrate_steps(geo, pp, dp, state, n, h, duration, work):
+def integrate_steps(geo, pp, dp, state, n, h, duration, work, pr):
     """``n`` RK4 steps of ``h`` (``duration`` = n h) under the active command, then move
     the lagged torque and the I^2 t accumulators along."""
     lag = dp[DP_TORQUE_LAG]
@@ -160,7 +162,7 @@ def integrate_steps(geo, pp, dp, state, n, h, duration, work):
     for i in range(4):
         tau0[i] = state[ST_TORQUE_ACTUAL + i]
     for step in range(n):
-        if not rk4_step(geo, pp, state, h, step * h, lag, work):
+        if not rk4_step(geo, pp, state, h, step * h, lag, work, pr):
             state[ST_FAILED] = 1.0
             return False
         # A robot coming to rest under friction decays its velocity exponentially into
@@ -181,7 +183,7 @@ def integrate_steps(geo, pp, dp, state, n, h, duration, work):
 
 
 @njit(cache=True)
-def plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, out_vel, out_torque, work, elapsed, cpr):
+def plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, out_vel, out_torque, work, elapsed, cpr, pr, ps, rng):
     """First half of a SYNC: integrate up to it under the torque that was active, then latch
     the encoders and the drives' velocity estimate. ``elapsed`` <= 0: lock-step, exactly one
     period; > 0: real time, the wall time since the last call in fixed sub-steps. Returns False
@@ -193,10 +195,10 @@ def plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, 
             if state[ST_PREPARED] != 0.0:
                 state[ST_PREPARED] = 0.0  # integrated ahead by plant_prepare
             else:
-                ok = integrate(geo, pp, dp, state, period, work)
+                ok = integrate(geo, pp, dp, state, period, work, pr)
             since = period
         else:
-            ok = advance_realtime(geo, pp, dp, state, elapsed, work)
+            ok = advance_realtime(geo, pp, dp, state, elapsed, work, pr)
             since = state[ST_SINCE_SAMPLE]
     else:
         since = period
@@ -206,11 +208,19 @@ def plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, 
         state[ST_FAILED] = 1.0
         ok = False
     first = state[ST_STARTED] == 0.0
+    encoder = pr[prof.PR_ENCODER_ON] != 0.0
     for i in range(4):
-        c = units.rad_to_counts(q[i], cpr[i], offsets[i], directions[i]) if status == kin.IK_OK else prev_counts[i]
+        if status != kin.IK_OK:
+            c = prev_counts[i]
+        elif encoder:
+            c = encoder_counts(pr, i, q[i], cpr[i], offsets[i], directions[i], rng)
+        else:
+            c = units.rad_to_counts(q[i], cpr[i], offsets[i], directions[i])
         if first or since <= 0.0:
             # no sample yet, or no plant time elapsed since the last one: keep the estimate
             out_vel[i] = 0 if first else out_vel[i]
+        elif encoder and pr[prof.PR_VEL_TC + i] > 0.0:
+            out_vel[i] = round(filtered_velocity(pr, ps, i, (c - prev_counts[i]) / since, since))
         else:
             out_vel[i] = round((c - prev_counts[i]) / since)
         prev_counts[i] = c
@@ -222,17 +232,91 @@ def plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, 
 
 
 @njit(cache=True)
-def plant_apply(dp, state, target_unm, enabled, directions, out_limited):
+def minstd_gauss(rng):
+    """A standard normal number from the MINSTD generator whose state is ``rng[0]`` (Box-Muller
+    on two draws): seeded and deterministic per plant, whatever else runs in the process."""
+    a = (rng[0] * 48271) % 2147483647
+    b = (a * 48271) % 2147483647
+    rng[0] = b
+    u1 = a / 2147483647.0
+    u2 = b / 2147483647.0
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
+@njit(cache=True)
+def encoder_counts(pr, i, q, cpr, offset, direction, rng):
+    """A profile's encoder (docs/plant-profiles.md): the interpolation error (periodic over one
+    line, amplitude a fraction of a line period), the encoder's own resolution (lines x
+    quadrature x interpolation), then the drive's counts with additive noise (seeded)."""
+    lines = pr[prof.PR_ENC_LINES + i]
+    ierr = pr[prof.PR_ENC_IERR + i]
+    if ierr > 0.0:
+        q = q + ierr * (2.0 * math.pi / lines) * math.sin(lines * q)
+    res = pr[prof.PR_ENC_RES + i]
+    # centre of the encoder's own step, so that a resolution equal to the drive's reproduces it
+    q = (math.floor(q * (res / (2.0 * math.pi))) + 0.5) * (2.0 * math.pi / res)
+    c = units.rad_to_counts(q, cpr, offset, direction)
+    noise = pr[prof.PR_ENC_NOISE + i]
+    if noise > 0.0:
+        c += round(noise * minstd_gauss(rng))
+    return c
+
+
+@njit(cache=True)
+def filtered_velocity(pr, ps, i, raw, since):
+    """The drive's velocity estimate through a first-order filter of time constant
+    ``PR_VEL_TC`` (exact discretisation over ``since`` seconds) [counts/s]."""
+    k = 1.0 - math.exp(-since / pr[prof.PR_VEL_TC + i])
+    v = ps[prof.PS_VEL + i] + k * (raw - ps[prof.PS_VEL + i])
+    ps[prof.PS_VEL + i] = v
+    return v
+
+
+@njit(cache=True)
+def drive_torque(pr, ps, i, target):
+    """A profile's drive between the latched target and the current loop: deadband (the torque
+    moves by the deadband towards zero, zero inside it), torque-constant error (gain)."""
+    db = pr[prof.PR_DEADBAND + i]
+    if target > db:
+        target -= db
+    elif target < -db:
+        target += db
+    else:
+        target = 0.0
+    return target * pr[prof.PR_GAIN + i]
+
+
+@njit(cache=True)
+def delay_line(pr, ps, state):
+    """Extra transport delay of ``PR_DELAY`` SYNC periods: the commands just latched go into a
+    ring, the ones latched that many SYNCs ago come out into the current loop's reference."""
+    d = int(pr[prof.PR_DELAY])
+    if d <= 0:
+        return
+    cur = int(ps[prof.PS_CURSOR])
+    for i in range(4):
+        slot = prof.PS_RING + 4 * cur + i
+        out = ps[slot]
+        ps[slot] = state[ST_TORQUE_COMMAND + i]
+        state[ST_TORQUE_COMMAND + i] = out
+    ps[prof.PS_CURSOR] = (cur + 1) % d
+
+
+@njit(cache=True)
+def plant_apply(dp, state, target_unm, enabled, directions, out_limited, pr, ps):
     """Second half of a SYNC: the drives apply their new target torques (micro N m, drive
     axis): zero with the power stage off, clamped to the peak torque, folded back to the
     continuous torque while the I^2 t accumulator is exhausted. Applying after sampling is
     the same physics as before: the sample does not depend on the command of the same
     instant (the lagged torque is continuous)."""
     i2t_max = dp[DP_I2T_MAX]
+    drive = pr[prof.PR_DRIVE_ON] != 0.0
     for i in range(4):
         target = 0.0
         if enabled[i]:
             target = directions[i] * units.micro_nm_to_nm(target_unm[i])
+            if drive:
+                target = drive_torque(pr, ps, i, target)
         limit = dp[DP_PEAK] if state[ST_I2T + i] < i2t_max else dp[DP_CONTINUOUS]
         limited = False
         if target > limit:
@@ -243,25 +327,27 @@ def plant_apply(dp, state, target_unm, enabled, directions, out_limited):
             limited = True
         state[ST_TORQUE_COMMAND + i] = target
         out_limited[i] = limited
+    if drive:
+        delay_line(pr, ps, state)
 
 
 @njit(cache=True)
-def plant_prepare(geo, pp, dp, state, work):
+def plant_prepare(geo, pp, dp, state, work, pr):
     """Lock-step: integrate the coming period now, under the torque just applied, so that the
     next SYNC only latches the encoders (the same operations in the same order as integrating
     at that SYNC: the result is identical)."""
     if state[ST_STARTED] == 0.0 or state[ST_FAILED] != 0.0 or state[ST_PREPARED] != 0.0:
         return state[ST_FAILED] == 0.0
-    ok = integrate(geo, pp, dp, state, dp[DP_PERIOD], work)
+    ok = integrate(geo, pp, dp, state, dp[DP_PERIOD], work, pr)
     state[ST_PREPARED] = 1.0
     return ok
 
 
 @njit(cache=True)
-def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, prev_counts, out_pos, out_vel, out_torque, out_limited, work, elapsed, cpr):
+def plant_sync(geo, pp, dp, state, target_unm, enabled, offsets, directions, prev_counts, out_pos, out_vel, out_torque, out_limited, work, elapsed, cpr, pr, ps, rng):
     """One SYNC: :func:`plant_sample` then :func:`plant_apply`."""
-    ok = plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, out_vel, out_torque, work, elapsed, cpr)
-    plant_apply(dp, state, target_unm, enabled, directions, out_limited)
+    ok = plant_sample(geo, pp, dp, state, offsets, directions, prev_counts, out_pos, out_vel, out_torque, work, elapsed, cpr, pr, ps, rng)
+    plant_apply(dp, state, target_unm, enabled, directions, out_limited, pr, ps)
     return ok
 
 
@@ -274,13 +360,16 @@ F_STATE = F_DP + DP_SIZE
 F_TORQUE = F_STATE + ST_SIZE
 F_WORK = F_TORQUE + 4
 F_CPR = F_WORK + 14 * 4  # encoder counts per revolution, per joint
-F_SIZE = F_CPR + 4
+F_PROF = F_CPR + 4  # the plant profile (plant_emulator.profile, PR_*)
+F_PSTATE = F_PROF + prof.PR_SIZE  # the profile's state (PS_*)
+F_SIZE = F_PSTATE + prof.PS_SIZE
 I_OFFSETS = 0
 I_DIRECTIONS = 4
 I_PREV = 8
 I_POS = 12
 I_VEL = 16
-I_SIZE = 20
+I_RNG = 20  # the encoder noise's generator state
+I_SIZE = 21
 
 
 @njit(cache=True)
@@ -295,23 +384,28 @@ def plant_sample_packed(fbuf, ibuf, elapsed):
         ibuf[I_DIRECTIONS:I_PREV],
         ibuf[I_PREV:I_POS],
         ibuf[I_POS:I_VEL],
-        ibuf[I_VEL:I_SIZE],
+        ibuf[I_VEL:I_RNG],
         fbuf[F_TORQUE:F_WORK],
         fbuf[F_WORK:F_CPR].reshape((14, 4)),
         elapsed,
-        fbuf[F_CPR:F_SIZE],
+        fbuf[F_CPR:F_PROF],
+        fbuf[F_PROF:F_PSTATE],
+        fbuf[F_PSTATE:F_SIZE],
+        ibuf[I_RNG:I_SIZE],
     )
 
 
 @njit(cache=True)
 def plant_apply_packed(fbuf, ibuf, out_limited, target_unm, enabled):
     """:func:`plant_apply` on the packed buffers of a :class:`Plant`."""
-    plant_apply(fbuf[F_DP:F_STATE], fbuf[F_STATE:F_TORQUE], target_unm, enabled, ibuf[I_DIRECTIONS:I_PREV], out_limited)
+    plant_apply(fbuf[F_DP:F_STATE], fbuf[F_STATE:F_TORQUE], target_unm, enabled, ibuf[I_DIRECTIONS:I_PREV], out_limited,
+                fbuf[F_PROF:F_PSTATE], fbuf[F_PSTATE:F_SIZE])
 
 
 @njit(cache=True)
 def plant_prepare_packed(fbuf):
-    return plant_prepare(fbuf[F_GEO:F_PP], fbuf[F_PP:F_DP], fbuf[F_DP:F_STATE], fbuf[F_STATE:F_TORQUE], fbuf[F_WORK:F_CPR].reshape((14, 4)))
+    return plant_prepare(fbuf[F_GEO:F_PP], fbuf[F_PP:F_DP], fbuf[F_DP:F_STATE], fbuf[F_STATE:F_TORQUE], fbuf[F_WORK:F_CPR].reshape((14, 4)),
+                         fbuf[F_PROF:F_PSTATE])
 
 
 @njit(cache=True)
@@ -328,12 +422,15 @@ def plant_sync_packed(fbuf, ibuf, out_limited, target_unm, enabled, elapsed):
         ibuf[I_DIRECTIONS:I_PREV],
         ibuf[I_PREV:I_POS],
         ibuf[I_POS:I_VEL],
-        ibuf[I_VEL:I_SIZE],
+        ibuf[I_VEL:I_RNG],
         fbuf[F_TORQUE:F_WORK],
         out_limited,
         fbuf[F_WORK:F_CPR].reshape((14, 4)),
         elapsed,
-        fbuf[F_CPR:F_SIZE],
+        fbuf[F_CPR:F_PROF],
+        fbuf[F_PROF:F_PSTATE],
+        fbuf[F_PSTATE:F_SIZE],
+        ibuf[I_RNG:I_SIZE],
     )
 
 
@@ -353,6 +450,7 @@ class Plant:
         gravity: bool | None = None,
         initial_pose=None,
         initial_pose_dot=None,
+        profile: PlantProfile | None = None,
     ):
         if not cycle_period_s > 0:
             raise ValueError(f"cycle period must be positive, got {cycle_period_s}")
@@ -368,12 +466,21 @@ class Plant:
         self.dp = self._f[F_DP:F_STATE]
         self.state = self._f[F_STATE:F_TORQUE]
         self._work = self._f[F_WORK:F_CPR].reshape((14, 4))
-        self._f[F_CPR:F_SIZE] = desc.joint_counts_per_rev
-        self.geo[:] = desc.geometry()
+        self._f[F_CPR:F_PROF] = desc.joint_counts_per_rev
+        self.profile = load_profile(None) if profile is None else profile
+        self.geo[:] = desc.geometry() if not prof.has_geometry_error(self.profile) else profiled_geometry(desc, self.profile)
         self.pp[:] = dyn.plant_parameters(desc, scenario, friction=friction, gravity=gravity)
+        gravity_vector = self.profile.get("mounting.gravity")
+        if gravity_vector is not None and gravity is not False:
+            self.pp[dyn.PP_GRAVITY_X : dyn.PP_GRAVITY_Y + 1] = gravity_vector
+        self.pr = self._f[F_PROF:F_PSTATE]
+        self.pr[:] = prof.profile_arrays(self.profile, desc, float(self.pp[dyn.PP_J_CRANK_GROUP]))
+        if not friction:
+            self.pr[prof.PR_COULOMB_POS : prof.PR_STRIBECK_V] = 0.0
+        self._i[I_RNG] = prof.seed_of(self.profile)
         self.dp[DP_PERIOD] = cycle_period_s
         self.dp[DP_SUBSTEPS] = int(substeps)
-        self.dp[DP_TORQUE_LAG] = desc.torque_lag
+        self.dp[DP_TORQUE_LAG] = self.profile.get("drive.current_loop_time_constant", desc.torque_lag)
         self.dp[DP_PEAK] = desc.peak_torque
         self.dp[DP_CONTINUOUS] = desc.continuous_torque
         self.dp[DP_I2T_MAX] = (desc.peak_torque**2 - desc.continuous_torque**2) * desc.i2t_time
@@ -388,7 +495,7 @@ class Plant:
             self.state[ST_POSE_DOT : ST_POSE_DOT + 3] = np.asarray(initial_pose_dot, dtype=float)
         self.feedback = Feedback(
             position_counts=self._i[I_POS:I_VEL],
-            velocity_counts_per_s=self._i[I_VEL:I_SIZE],
+            velocity_counts_per_s=self._i[I_VEL:I_RNG],
             torque_actual_nm=self._f[F_TORQUE:F_WORK],
             torque_limited=np.zeros(4, dtype=np.bool_),
         )
@@ -436,7 +543,7 @@ class Plant:
         keeps moving, and coasting, whatever the controller does."""
         if elapsed_s <= 0.0:
             return not self.failed
-        return bool(advance_realtime(self.geo, self.pp, self.dp, self.state, elapsed_s, self._work))
+        return bool(advance_realtime(self.geo, self.pp, self.dp, self.state, elapsed_s, self._work, self.pr))
 
     # -- inspection ----------------------------------------------------------------------
     @property
@@ -462,21 +569,36 @@ class Plant:
         return q
 
     def energy(self) -> float:
-        return float(dyn.total_energy(self.geo, self.pp, self.state[ST_POSE : ST_POSE + 3], self.state[ST_POSE_DOT : ST_POSE_DOT + 3]))
+        return float(dyn.total_energy(self.geo, self.pp, self.state[ST_POSE : ST_POSE + 3], self.state[ST_POSE_DOT : ST_POSE_DOT + 3], self.pr))
 
 
-def build_plant(robot_path: str | None, scenario: str, cycle_period_s: float, **kwargs) -> Plant:
-    """The plant for a description file (None: the shipped default) and scenario, with its
-    kernels loaded (numba compiles or loads them on first call: hundreds of milliseconds
-    that must not fall into the first SYNC)."""
+def build_plant(robot_path: str | None, scenario: str, cycle_period_s: float, profile: str | None = None, **kwargs) -> Plant:
+    """The plant for a description file (None: the shipped default), scenario and plant profile
+    (a shipped name or a path; None: ``ideal``), with its kernels loaded (numba compiles or
+    loads them on first call: hundreds of milliseconds that must not fall into the first SYNC)."""
     desc = load_description(robot_path)
-    warm_up(desc)
-    return Plant(desc, scenario=scenario, cycle_period_s=cycle_period_s, **kwargs)
+    plant_profile = load_profile(profile)
+    warm_up(desc, plant_profile)
+    return Plant(desc, scenario=scenario, cycle_period_s=cycle_period_s, profile=plant_profile, **kwargs)
 
 
-def warm_up(desc: RobotDescription) -> None:
+def profiled_geometry(desc: RobotDescription, profile: PlantProfile) -> np.ndarray:
+    """The plant's geometry array with the profile's geometric errors (base joints, link
+    lengths); the controller keeps the description's."""
+    base, lengths = prof.overlay_geometry(profile, desc)
+    return kin.make_geometry(
+        lengths["crank_length"],
+        lengths["coupler_length"],
+        desc.platform_length,
+        desc.base_joints if base is None else base,
+        desc.platform_end,
+        desc.elbow_signs,
+    )
+
+
+def warm_up(desc: RobotDescription, profile: PlantProfile | None = None) -> None:
     """Run every per-SYNC kernel once on a throw-away plant."""
-    scratch = Plant(desc)
+    scratch = Plant(desc, profile=profile)
     zero = np.zeros(4, dtype=np.int64)
     off = np.zeros(4, dtype=np.bool_)
     scratch.sync(zero, off)

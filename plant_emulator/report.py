@@ -112,6 +112,8 @@ class EmulatorReport:
     #: With the timing of a physical bus (``edcal emulate --bus-timing``): what the modelled
     #: wire carried (:meth:`plant_emulator.bus_timing.timed_bus.TimedBus.timing_report`); None without.
     bus_timing: dict | None = None
+    #: The robot plant's profile (name, hash, path; docs/plant-profiles.md); None for the bench plant.
+    plant_profile: dict | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -129,6 +131,8 @@ class EmulatorReport:
             f"bus-level bad traffic: unknown id {self.unknown_id}, extended id {self.extended_id}, "
             f"error frames {self.error_frames}, RTR to unknown id {self.remote_unknown}",
         ]
+        if self.plant_profile:
+            lines.append(f"plant profile: {self.plant_profile['name']} (hash {self.plant_profile['hash']})")
         if self.mode == "real time" and self.syncs:
             lag = self.wall_since_first_sync_s - self.plant_time_s
             lines.append(
@@ -220,6 +224,8 @@ class EndReport:
         self._faults = faults
         self._clock = clock  # the plant clock: start time, first SYNC
         self._lockstep = lockstep
+        profile = getattr(plant, "profile", None)
+        data.plant_profile = profile.summary() if profile is not None else None
 
     def progress(self, now: float) -> EmulatorReport:
         """The report with its times brought up to ``now`` (for a progress line)."""

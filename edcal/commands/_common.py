@@ -14,6 +14,16 @@ def add_robot_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", metavar="PATH", help="robot description TOML (default: the shipped Dual-V description)")
 
 
+def add_plant_profile_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--plant-profile",
+        metavar="NAME|PATH",
+        default=None,
+        help="the emulated robot's error sources: ideal (default), dualv-lab, or a profile TOML "
+        "(docs/plant-profiles.md); the controller never sees it",
+    )
+
+
 def add_controller_config_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--controller-config",

@@ -18,10 +18,11 @@ from pathlib import Path
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from edcal.children import Child, edcal_argv, free_tcp_port, stop_all
-from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
+from edcal.commands._common import add_controller_config_argument, add_plant_profile_argument, add_robot_argument, console, positive_float
 from edcal.commands.run import print_timing
 from edcal.commands.simulate import results_table
 from edcal.runs import RunRequest, write_json
+from plant_emulator.profile import load_profile
 from user_errors import UserError
 
 DEFAULT_RRD = "edcal-demo.rrd"
@@ -52,6 +53,7 @@ def register(sub) -> None:
                         "of ms at times; a drive ships with 10 periods, 1 ms)")
     add_robot_argument(p)
     add_controller_config_argument(p)
+    add_plant_profile_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.set_defaults(func=run)
 
@@ -70,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--rrd {rrd}: a Rerun recording must end in .rrd")
     # Validate the configuration here, before any process starts.
     RunRequest(args.controller, args.scenario, args.duration, args.robot, args.controller_config, args.rate).prepare(keep_records=False)
+    plant_profile = load_profile(args.plant_profile)
 
     work = Path(tempfile.mkdtemp(prefix="edcal-demo-"))
     channel = f"demo{os.getpid() % 100000}"
@@ -81,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
     if args.robot:
         common += ["--robot", args.robot]
     emu_argv = edcal_argv("emulate", "--interface", "uvcan", "--channel", channel, "--scenario", args.scenario, "--json", str(work / "emulator.json"), "--quiet", *common)
+    if args.plant_profile:
+        emu_argv += ["--plant-profile", args.plant_profile]
     if args.lockstep:
         emu_argv.append("--lockstep")
     if emu_cpu is not None and not args.lockstep:
@@ -139,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
         "work_dir": str(work),
         "exit_status": statuses,
         "emulator": _emulator_summary(emu_report),
+        "plant_profile": plant_profile.summary(),
         "recording": rec_report,
         "rrd": str(rrd) if rrd is not None else None,
     }
@@ -177,5 +183,5 @@ def _load_json(path: Path):
 def _emulator_summary(report) -> dict | None:
     if not report:
         return None
-    keep = ("syncs", "plant_time_s", "wall_time_s", "frames_received", "frames_sent", "stop_reason")
+    keep = ("syncs", "plant_time_s", "wall_time_s", "frames_received", "frames_sent", "stop_reason", "plant_profile")
     return {k: report.get(k) for k in keep if k in report}

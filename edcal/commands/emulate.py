@@ -56,6 +56,9 @@ def register(subparsers) -> None:
     p.add_argument("--scenario", default="nominal", choices=("nominal", "payload"),
                    help="plant scenario (payload: 4 kg, 0.025 kg m^2 at the platform)")
     p.add_argument("--robot", default=None, help="robot description TOML (default: the shipped one)")
+    p.add_argument("--plant-profile", default=None, metavar="NAME|PATH",
+                   help="robot plant: its error sources, ideal (default), dualv-lab or a profile TOML "
+                        "(docs/plant-profiles.md)")
     p.add_argument("--plant", default="robot", choices=("robot", "bench"),
                    help="robot: the Dual-V rigid-body plant; bench: four independent joint inertias "
                         "(bus tests, no robot model)")
@@ -137,7 +140,7 @@ def _options(args: argparse.Namespace) -> EmulatorOptions:
         raise UserError(f"--nodes must be comma-separated node ids such as 1,2,3,4, got '{args.nodes}'") from None
     return EmulatorOptions(
         node_ids=node_ids, lockstep=bool(args.lockstep), plant=args.plant, scenario=args.scenario,
-        robot=args.robot, cycle_period_us=args.cycle_period_us, substeps=args.substeps,
+        robot=args.robot, plant_profile=args.plant_profile, cycle_period_us=args.cycle_period_us, substeps=args.substeps,
         busy_poll_us=args.busy_poll_us, inject=tuple(args.inject), seed=args.seed, bus_timing=args.bus_timing,
         bitrate=args.bitrate, data_bitrate=args.data_bitrate, host_queue=args.host_queue,
         node_queue=args.node_queue)

@@ -7,7 +7,7 @@ import argparse
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from edcal.commands._common import add_controller_config_argument, add_robot_argument, console, positive_float
+from edcal.commands._common import add_controller_config_argument, add_plant_profile_argument, add_robot_argument, console, positive_float
 from edcal.runs import DEFAULT_DURATION_S, write_json
 from edcal.simulation import simulate
 from tools.recording import write_rrd
@@ -32,6 +32,7 @@ def register(sub) -> None:
     p.add_argument("--rrd", metavar="PATH", help="also write a Rerun recording of every cycle")
     add_robot_argument(p)
     add_controller_config_argument(p)
+    add_plant_profile_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -66,6 +67,7 @@ def simulate_with_progress(controller, scenario, args, label=None, keep_records=
             rate_hz=args.rate,
             keep_records=keep,
             progress=tick,
+            plant_profile=getattr(args, "plant_profile", None),
         )
     return result, run
 
@@ -107,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
         write_json(args.json, result)
     if args.json != "-":
         c = console()
-        c.print(results_table({args.controller: result}, f"{args.scenario} scenario, {result['duration_s']:.2f} s simulated in process", result["theta_lumped"]))
+        c.print(results_table({args.controller: result}, f"{args.scenario} scenario, {result['duration_s']:.2f} s simulated in process, plant profile {result['plant_profile']['name']}", result["theta_lumped"]))
         c.print(
             f"{result['cycles']} cycles at {result['rate_hz']:.0f} Hz in {result['wall_s']:.2f} s wall "
             f"({result['duration_s'] / max(result['wall_s'], 1e-9):.1f}x real time)"
