@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 
 import numpy as np
 import pytest
@@ -66,7 +67,7 @@ def test_dualv_lab_profile_loads_with_a_source_for_every_value():
     assert lab.values and all(v.source in prof.SOURCES for v in lab.values.values())
     assert set(lab.free) <= set(lab.values)
     # the written TOML reads back to the same plant
-    again = profile_from_dict(__import__("tomllib").loads(profile_toml(lab)))
+    again = profile_from_dict(tomllib.loads(profile_toml(lab)))
     assert again.hash == lab.hash
 
 
