@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import tomllib
 
 import numpy as np
 
@@ -21,6 +22,7 @@ from dualv.trajectory import build_trajectory
 from edcal.simulation import simulate
 from host.stall_probe import measure_floor
 from plant_emulator.plant import Plant
+from plant_emulator.profile import profile_from_dict, shipped_profiles
 from rt_controller.config import load_controller_config
 from rt_controller.controller import Controller
 from rt_controller.telemetry.record import empty_records
@@ -36,21 +38,39 @@ def percentiles(samples_ns: np.ndarray) -> dict:
     return {k: float(np.percentile(us, p)) for k, p in (("p50", 50), ("p99", 99), ("p999", 99.9))} | {"max": float(us.max())}
 
 
+def every_source_profile():
+    """dualv-lab with every error source on (also the velocity filter, the deadband and a
+    coarser encoder, which dualv-lab leaves at the description's)."""
+    data = tomllib.loads(shipped_profiles()["dualv-lab"].read_text())
+    data["name"] = "every-source"
+    data["drive"]["deadband"]["value"] = 0.01
+    data["encoder"]["interpolation"] = {"value": 16, "unit": "", "source": "assumed"}
+    data["encoder"]["velocity_filter_time_constant"] = {"value": 2e-4, "unit": "s", "source": "assumed"}
+    return profile_from_dict(data)
+
+
 def bench_plant(n: int) -> dict:
+    """The plant's SYNC step with the ideal profile and with every error source on, in blocks
+    taken in turn so that both see the same machine."""
     desc = load_description()
-    plant = Plant(desc, initial_pose_dot=[0.02, -0.03, 0.1])
+    plants = {"ideal": Plant(desc, initial_pose_dot=[0.02, -0.03, 0.1]),
+              "every_source": Plant(desc, initial_pose_dot=[0.02, -0.03, 0.1], profile=every_source_profile())}
     torque = np.array([1_000_000, -500_000, 250_000, 0], dtype=np.int64)
     on = np.ones(4, dtype=np.bool_)
-    plant.sync(torque, on)
-    clock = time.perf_counter_ns
-    out = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        t0 = clock()
+    for plant in plants.values():
         plant.sync(torque, on)
-        out[i] = clock() - t0
-        if i % 2000 == 1999:
-            torque = -torque  # keep the robot near home
-    return percentiles(out)
+    clock = time.perf_counter_ns
+    out = {name: np.empty(n, dtype=np.int64) for name in plants}
+    block = 2000
+    for start in range(0, n, block):
+        for name, plant in plants.items():
+            samples = out[name]
+            for i in range(start, min(start + block, n)):
+                t0 = clock()
+                plant.sync(torque, on)
+                samples[i] = clock() - t0
+        torque = -torque  # keep the robots near home
+    return {name: percentiles(v) for name, v in out.items()}
 
 
 def bench_control(n: int, kind: str) -> dict:
@@ -116,8 +136,11 @@ def main() -> int:
     result["floor_after"] = stall_floor()
     f = result["floor"]
     print(f"stall floor: {f['stall_pct']:.2f} % of a busy loop lost, {f['stalls_over_100us_per_s']:.1f} stalls > 100 us per second")
-    p = result["plant_sync_us"]
-    print(f"plant sync (RK4 + drives + encoders), per call: p50 {p['p50']:.2f} us  p99 {p['p99']:.2f}  p99.9 {p['p999']:.2f}  max {p['max']:.0f}")
+    for name, p in result["plant_sync_us"].items():
+        print(f"plant sync (RK4 + drives + encoders), {name} profile, per call: p50 {p['p50']:.2f} us  p99 {p['p99']:.2f}  "
+              f"p99.9 {p['p999']:.2f}  max {p['max']:.0f}")
+    ps = result["plant_sync_us"]
+    print(f"plant sync, every source on / ideal (p50): {ps['every_source']['p50'] / ps['ideal']['p50']:.2f}x")
     for k, v in result["control"].items():
         u, q = v["update_us"], v["post_us"]
         print(f"{k} update: p50 {u['p50']:.2f} us  p99 {u['p99']:.2f}   post (FK + criteria): p50 {q['p50']:.2f} us  p99 {q['p99']:.2f}")
