@@ -201,7 +201,8 @@ def calibrate(profile: PlantProfile, targets: Targets, duration_s: float, max_ev
     u0 = (x0 - lows) / (highs - lows)
 
     def profile_at(u) -> PlantProfile:
-        x = lows + np.clip(u, 0.0, 1.0) * (highs - lows)
+        # four significant digits: what a profile file states, and what every evaluation ran
+        x = [float(f"{v:.4g}") for v in lows + np.clip(u, 0.0, 1.0) * (highs - lows)]
         updates = {}
         for k, xi in zip(profile.free, x):
             old = profile.values[k].value
@@ -221,7 +222,7 @@ def calibrate(profile: PlantProfile, targets: Targets, duration_s: float, max_ev
         if not all(m["stable"] for m in measured.values()):
             r = r + 10.0  # an unstable closed loop is never a fit
         cost = float(0.5 * r @ r)
-        entry = {"values": {k: float(v) for k, v in zip(profile.free, lows + np.clip(u, 0, 1) * (highs - lows))},
+        entry = {"values": {k: float(np.ravel(p.values[k].value)[0]) for k in profile.free},
                  "cost": cost, "rows": rows}
         history.append(entry)
         if cost < best["cost"]:
