@@ -185,3 +185,23 @@ def test_cli_refuses_a_bad_profile_in_one_line_with_status_2(tmp_path, capsys, c
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert "drive.current_loop_time_constant: unit = 'ms'" in err
+
+
+# ------------------------------------------------------------------------ calibration
+def test_calibrate_writes_a_calibrated_profile_with_its_residuals(tmp_path):
+    out = tmp_path / "lab.toml"
+    assert main(["calibrate", "--duration", "4.2", "--max-evaluations", "1", "--out", str(out), "--quiet"]) == 0
+    cal = load_profile(str(out))
+    lab = load_profile("dualv-lab")
+    assert cal.free == lab.free
+    assert all(cal.values[k].source == "calibrated" for k in cal.free)
+    assert all(cal.values[k].source == lab.values[k].source for k in cal.values if k not in cal.free)
+    assert cal.residuals["evaluations"] == 1 and "rmse_xy_m_nominal" in cal.residuals
+    assert cal.residuals["rmse_xy_m_nominal"]["wanted"] == 4.8173e-4
+
+
+def test_targets_for_edcal_are_refused(tmp_path, capsys):
+    bad = tmp_path / "targets.toml"
+    bad.write_text('name = "x"\ncontroller = "edcal"\n[[target]]\nmetric = "rmse_xy_m"\nscenario = "nominal"\nvalue = 1e-4\n')
+    assert main(["calibrate", "--targets", str(bad), "--out", str(tmp_path / "o.toml")]) == 2
+    assert "calibrated with DCAL only" in capsys.readouterr().err
