@@ -161,8 +161,12 @@ def integrate_steps(geo, pp, dp, state, n, h, duration, work, pr):
     tau0 = work[0]
     for i in range(4):
         tau0[i] = state[ST_TORQUE_ACTUAL + i]
+    # Without the profile's dynamics the RK4 step is compiled with no profile at all (numba
+    # prunes its branches on None): the ideal plant runs the code it ran before profiles.
+    profiled = pr[prof.PR_DYNAMICS_ON] != 0.0
     for step in range(n):
-        if not rk4_step(geo, pp, state, h, step * h, lag, work, pr):
+        ok = rk4_step(geo, pp, state, h, step * h, lag, work, pr) if profiled else rk4_step(geo, pp, state, h, step * h, lag, work, None)
+        if not ok:
             state[ST_FAILED] = 1.0
             return False
         # A robot coming to rest under friction decays its velocity exponentially into
