@@ -205,3 +205,12 @@ def test_targets_for_edcal_are_refused(tmp_path, capsys):
     bad.write_text('name = "x"\ncontroller = "edcal"\n[[target]]\nmetric = "rmse_xy_m"\nscenario = "nominal"\nvalue = 1e-4\n')
     assert main(["calibrate", "--targets", str(bad), "--out", str(tmp_path / "o.toml")]) == 2
     assert "calibrated with DCAL only" in capsys.readouterr().err
+
+
+def test_emulator_report_names_the_plant_profile():
+    from plant_emulator.report import EmulatorReport, EndReport
+
+    data = EmulatorReport()
+    lab = load_profile("dualv-lab")
+    EndReport(data, plant=Plant(DESC, profile=lab), bus=None, nodes=[], faults=None, clock=None, lockstep=True)
+    assert data.plant_profile == lab.summary() and "dualv-lab" in data.format_text()
