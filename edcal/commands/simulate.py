@@ -8,7 +8,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from drivers.cia402.profile import DEFAULT_PROFILE, load_profile
-from edcal.commands._common import add_controller_config_argument, add_drive_profile_argument, add_robot_argument, console, json_output_path, positive_float
+from edcal.commands._common import (add_controller_config_argument, add_drive_profile_argument, add_plant_profile_argument, add_robot_argument, console,
+                                     json_output_path, positive_float)
 from edcal.runs import DEFAULT_DURATION_S, write_json
 from edcal.simulation import simulate
 from tools.recording import write_rrd
@@ -34,6 +35,7 @@ def register(sub) -> None:
     add_robot_argument(p)
     add_controller_config_argument(p)
     add_drive_profile_argument(p)
+    add_plant_profile_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -69,6 +71,7 @@ def simulate_with_progress(controller, scenario, args, label=None, keep_records=
             keep_records=keep,
             progress=tick,
             drive_profile=drive_profile_of(args),
+            plant_profile=getattr(args, "plant_profile", None),
         )
     return result, run
 
@@ -116,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         write_json(args.json, result)
     if args.json != "-":
         c = console()
-        c.print(results_table({args.controller: result}, f"{args.scenario} scenario, {result['duration_s']:.2f} s simulated in process", result["theta_lumped"]))
+        c.print(results_table({args.controller: result}, f"{args.scenario} scenario, {result['duration_s']:.2f} s simulated in process, plant profile {result['plant_profile']['name']}", result["theta_lumped"]))
         c.print(
             f"{result['cycles']} cycles at {result['rate_hz']:.0f} Hz in {result['wall_s']:.2f} s wall "
             f"({result['duration_s'] / max(result['wall_s'], 1e-9):.1f}x real time)"
