@@ -50,8 +50,9 @@ def endpoint(tmp_path: Path) -> str:
     return f"unixsock-stream/{tmp_path / 'z.sock'}"
 
 
-def start_bridge(endpoint: str, robot: str, rrd: Path, duration_s: float = 60.0, defer: bool = False):
-    bridge = TelemetryBridge(BridgeEndpoints(connect=(endpoint,)), robot=robot, rrd=rrd, defer=defer)
+def start_bridge(endpoint: str | BridgeEndpoints, robot: str, rrd: Path, duration_s: float = 60.0, defer: bool = False):
+    endpoints = endpoint if isinstance(endpoint, BridgeEndpoints) else BridgeEndpoints(connect=(endpoint,))
+    bridge = TelemetryBridge(endpoints, robot=robot, rrd=rrd, defer=defer)
     out: dict = {}
     ready = threading.Event()
 

@@ -9,7 +9,7 @@ import os
 import signal
 import sys
 
-from rt_controller.telemetry.config import DEFAULT_ENDPOINT, BridgeEndpoints
+from rt_controller.telemetry.config import DEFAULT_ENDPOINT, BridgeEndpoints, add_zenoh_arguments
 from rt_controller.telemetry.wire import validate_robot_name
 from tools.rerun_bridge import BridgeResult, BridgeStatus, TelemetryBridge
 from user_errors import UserError
@@ -23,6 +23,7 @@ def add_attach_arguments(p) -> None:
                         "e.g. unixsock-stream//tmp/edcal.sock)")
     p.add_argument("--listen", action="append", metavar="E",
                    help="listen on this Zenoh endpoint instead (when the controller is configured to connect)")
+    add_zenoh_arguments(p)
     p.add_argument("--duration", type=_positive_seconds, metavar="S",
                    help="stop after S seconds (default: when the run ends, or Ctrl-C)")
     p.add_argument("--nice", type=int, default=0, metavar="N",
@@ -63,7 +64,7 @@ def endpoints_from_args(args) -> BridgeEndpoints:
         validate_robot_name(args.robot)
     except ValueError as exc:
         raise UserError(f"--robot: {exc}") from None
-    endpoints = BridgeEndpoints.from_args(args.endpoint, args.listen)
+    endpoints = BridgeEndpoints.from_args(args.endpoint, args.listen, mode=args.zenoh_mode, zenoh_config=args.zenoh_config)
     apply_process_placement(args)
     return endpoints
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rt_controller.telemetry.config import BridgeEndpoints, make_zenoh_config
+from rt_controller.telemetry.config import BridgeEndpoints
 from rt_controller.telemetry.record import CYCLE_DTYPE
 from rt_controller.telemetry.wire import (
     BatchHeader,
@@ -273,11 +273,12 @@ class TelemetryBridge:
 
         start = time.monotonic()
         try:
-            session = zenoh.open(make_zenoh_config(listen=self.endpoints.listen, connect=self.endpoints.connect))
+            session = zenoh.open(self.endpoints.zenoh())
         except Exception as exc:
             raise UserError(
                 f"cannot open a Zenoh session (connect {list(self.endpoints.connect)}, listen "
-                f"{list(self.endpoints.listen)}): {exc}; check the endpoints (--endpoint/--listen)"
+                f"{list(self.endpoints.listen)}{', config ' + self.endpoints.zenoh_config if self.endpoints.zenoh_config else ''}): "
+                f"{exc}; check the endpoints (--endpoint/--listen) and --zenoh-config"
             ) from None
         reason = "stopped"
         try:

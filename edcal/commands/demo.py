@@ -22,6 +22,7 @@ from edcal.commands._common import add_controller_config_argument, add_robot_arg
 from edcal.commands.run import print_timing
 from edcal.commands.simulate import results_table
 from edcal.runs import RunRequest, write_json
+from rt_controller.telemetry.config import add_zenoh_arguments, load_zenoh_config_file
 from user_errors import UserError
 
 DEFAULT_RRD = "edcal-demo.rrd"
@@ -53,7 +54,20 @@ def register(sub) -> None:
     add_robot_argument(p)
     add_controller_config_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    add_zenoh_arguments(p.add_argument_group("telemetry (Zenoh; given to the controller and the recorder, "
+                                             "which then meet where the file says instead of on a private loopback port)"))
     p.set_defaults(func=run)
+
+
+def _zenoh_argv(args) -> list[str]:
+    """The Zenoh options both children get (empty: they meet on the demo's own loopback port)."""
+    if args.zenoh_config:
+        load_zenoh_config_file(args.zenoh_config)  # refused here, before any process starts
+    elif args.zenoh_mode == "client":
+        raise UserError("--zenoh-mode client: the controller and the recorder would meet only through a Zenoh "
+                        "router; give its endpoint in a file with --zenoh-config PATH")
+    return [*(["--zenoh-config", args.zenoh_config] if args.zenoh_config else []),
+            *(["--zenoh-mode", args.zenoh_mode] if args.zenoh_mode else [])]
 
 
 def _cpus() -> tuple[int | None, int | None]:
@@ -71,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
     # Validate the configuration here, before any process starts.
     RunRequest(args.controller, args.scenario, args.duration, args.robot, args.controller_config, args.rate).prepare(keep_records=False)
 
+    zenoh_argv = _zenoh_argv(args)
     work = Path(tempfile.mkdtemp(prefix="edcal-demo-"))
     channel = f"demo{os.getpid() % 100000}"
     robot_name = f"demo{os.getpid()}"
@@ -88,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     run_argv = edcal_argv(
         "run", "--interface", "uvcan", "--channel", channel, "--controller", args.controller, "--scenario", args.scenario,
         "--duration", repr(args.duration), "--json", str(work / "run.json"), "--progress-lines",
-        "--telemetry-listen", endpoint, "--telemetry-robot", robot_name, "--sync-watchdog-ms", repr(args.sync_watchdog_ms),
+        *(zenoh_argv or ["--telemetry-listen", endpoint]), "--telemetry-robot", robot_name, "--sync-watchdog-ms", repr(args.sync_watchdog_ms),
         "--max-missing-feedback", str(args.max_missing_feedback), *common,
     )  # fmt: skip
     if args.controller_config:
@@ -111,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         rec = None
         if rrd is not None:
             # the recorder writes when the run ends: both CPUs belong to the loop and the emulator meanwhile
-            rec_argv = edcal_argv("record", "--rrd", str(rrd), "--force", "--defer", "--nice", "19", "--robot", robot_name, "--endpoint", endpoint, "--json")
+            rec_argv = edcal_argv("record", "--rrd", str(rrd), "--force", "--defer", "--nice", "19", "--robot", robot_name, *(zenoh_argv or ["--endpoint", endpoint]), "--json")
             rec = Child("recorder", rec_argv, stdout=open(work / "recorder.json", "w"), stderr=logs["recorder"])
             children.append(rec)
         ctl = Child("controller", run_argv, stdout=subprocess.PIPE, stderr=logs["controller"])

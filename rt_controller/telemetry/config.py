@@ -22,6 +22,9 @@ TOML (all keys optional)::
     publisher_nice = 10                   # niceness of the publisher process (keeps it off the loop's back)
     publisher_cpus = []                   # CPU affinity of the publisher process ([] = auto: every CPU
                                           # no controller thread is pinned to, followed while running)
+    zenoh_mode = ""                       # "" = peer (or the file's mode); "client" to go through a router
+    zenoh_config = ""                     # a Zenoh JSON5 configuration file: its keys win over these
+                                          # defaults, explicit endpoints and mode win over the file
 """
 
 from __future__ import annotations
@@ -74,39 +77,144 @@ def endpoint_is_local(endpoint: str) -> bool:
         return False
 
 
-def zenoh_config_json(*, listen: Sequence[str], connect: Sequence[str]) -> dict[str, str]:
-    """The Zenoh config entries (key -> JSON5 value) of every session this project opens.
+ZENOH_MODES = ("peer", "client", "router")
 
-    Peer mode; exactly the given listen/connect endpoints (an empty ``listen`` means the
-    session listens nowhere, not Zenoh's default of all interfaces); multicast scouting and
-    gossip off; connection retries every 0.1-0.5 s so a bridge started before the controller
-    attaches as soon as it appears, and re-attaches after a controller restart; Zenoh's
-    shared-memory transport off.
+
+def load_zenoh_config_file(path: str, *, what: str = "--zenoh-config") -> dict:
+    """A Zenoh configuration file (JSON5, as Zenoh spells it: ``mode``, ``connect``,
+    ``listen``, ``scouting``, ...) as a nested dict; ``ConfigError`` with one line otherwise.
+
+    Only the shape is checked here (this runs in the controller's process, which never loads
+    Zenoh); Zenoh itself checks every key when the session opens.
     """
-    return {
-        "mode": '"peer"',
-        "listen/endpoints": json.dumps(list(listen)),
-        "connect/endpoints": json.dumps(list(connect)),
-        "scouting/multicast/enabled": "false",
-        "scouting/gossip/enabled": "false",
-        "connect/retry": json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}),
+    # json5 is pure Python and loads no network code, so the controller may parse the file
+    # before its publisher process starts, and refuse a typo before the run.
+    import json5
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except OSError as exc:
+        raise ConfigError(f"{what} {path}: {exc.strerror or exc}") from None
+    try:
+        tree = json5.loads(text)
+    except ValueError as exc:
+        raise ConfigError(f"{what} {path}: not a JSON5 Zenoh configuration ({exc})") from None
+    if not isinstance(tree, dict):
+        raise ConfigError(f"{what} {path}: a Zenoh configuration is an object {{ mode: ..., connect: ..., ... }}")
+    mode = tree.get("mode")
+    if mode is not None and mode not in ZENOH_MODES:
+        raise ConfigError(f"{what} {path}: mode {mode!r}; Zenoh knows {', '.join(ZENOH_MODES)}")
+    for section in ("listen", "connect"):
+        eps = (tree.get(section) or {}).get("endpoints") if isinstance(tree.get(section), dict) else None
+        if isinstance(eps, list):
+            for ep in eps:
+                _check_endpoint(ep, f"{what} {path}: {section}/endpoints")
+    return tree
+
+
+def _merge(base: dict, over: Mapping) -> dict:
+    """``over`` merged into ``base`` (objects key by key, anything else replaced)."""
+    for key, value in over.items():
+        if isinstance(value, Mapping) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = json.loads(json.dumps(value))
+    return base
+
+
+def zenoh_config_tree(
+    *,
+    listen: Sequence[str],
+    connect: Sequence[str],
+    mode: str = "",
+    file_tree: Mapping | None = None,
+    explicit: Sequence[str] = (),
+) -> dict:
+    """The Zenoh configuration (nested, as in a Zenoh JSON5 file) of a session this project opens.
+
+    Without a file: ``mode`` (default peer); exactly the given listen/connect endpoints (an
+    empty ``listen`` means the session listens nowhere, not Zenoh's default of all
+    interfaces; a client listens nowhere); multicast scouting and gossip off; connection
+    retries every 0.1-0.5 s so a bridge started before the controller attaches as soon as it
+    appears, and re-attaches after a controller restart; Zenoh's shared-memory transport off.
+
+    With ``file_tree`` (a ``--zenoh-config`` file): the file's keys win over those defaults,
+    and the settings named in ``explicit`` (``"mode"``, ``"listen"``, ``"connect"``: given as
+    options next to the file) win over the file.
+    """
+    mode = mode or "peer"
+    tree: dict = {
+        "mode": mode,
+        "listen": {"endpoints": [] if mode == "client" else list(listen)},
+        "connect": {
+            "endpoints": list(connect),
+            "retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2},
+        },
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         # Zenoh's own shared-memory transport would put files in /dev/shm that a killed
         # process leaves behind; batches are small enough to copy.
-        "transport/shared_memory/enabled": "false",
+        "transport": {"shared_memory": {"enabled": False}},
     }
+    if file_tree:
+        _merge(tree, file_tree)
+        if "mode" in explicit:
+            tree["mode"] = mode
+        if "listen" in explicit:
+            tree["listen"]["endpoints"] = list(listen)
+        if "connect" in explicit:
+            tree["connect"]["endpoints"] = list(connect)
+        file_listens = isinstance(file_tree.get("listen"), Mapping) and "endpoints" in file_tree["listen"]
+        if tree["mode"] == "client" and "listen" not in explicit and not file_listens:
+            tree["listen"]["endpoints"] = []
+    return tree
 
 
-def make_zenoh_config(*, listen: Sequence[str], connect: Sequence[str]):
-    """A ``zenoh.Config`` from :func:`zenoh_config_json`."""
+def zenoh_config_json(*, listen: Sequence[str], connect: Sequence[str], mode: str = "") -> dict[str, str]:
+    """The default configuration of :func:`zenoh_config_tree` as flat entries (key -> JSON5 value)."""
+    flat: dict[str, str] = {}
+
+    def walk(prefix: str, node) -> None:
+        for k, v in node.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict) and key not in ("connect/retry",):
+                walk(key + "/", v)
+            else:
+                flat[key] = json.dumps(v)
+
+    walk("", zenoh_config_tree(listen=listen, connect=connect, mode=mode))
+    return flat
+
+
+def make_zenoh_config(
+    *,
+    listen: Sequence[str],
+    connect: Sequence[str],
+    mode: str = "",
+    zenoh_config: str = "",
+    explicit: Sequence[str] = (),
+):
+    """A ``zenoh.Config`` from :func:`zenoh_config_tree` (``zenoh_config``: a file's path)."""
     # Imported here, not at the top: the controller process imports this module for
     # TelemetryConfig but never opens a Zenoh session (its publisher process does), so it
     # does not load Zenoh at all.
     import zenoh
 
-    cfg = zenoh.Config()
-    for key, value in zenoh_config_json(listen=listen, connect=connect).items():
-        cfg.insert_json5(key, value)
-    return cfg
+    file_tree = load_zenoh_config_file(zenoh_config) if zenoh_config else None
+    tree = zenoh_config_tree(listen=listen, connect=connect, mode=mode, file_tree=file_tree, explicit=explicit)
+    if file_tree:
+        warn_if_not_local(tree, zenoh_config)
+    return zenoh.Config.from_json5(json.dumps(tree))
+
+
+def warn_if_not_local(tree: Mapping, where: str) -> None:
+    """Log a warning for each setting of a configuration that reaches beyond this machine."""
+    listen = (tree.get("listen") or {}).get("endpoints")
+    for ep in listen if isinstance(listen, list) else []:
+        if isinstance(ep, str) and not endpoint_is_local(ep):
+            log.warning("%s: Zenoh will listen on %s, which is reachable from other machines", where, ep)
+    if ((tree.get("scouting") or {}).get("multicast") or {}).get("enabled", False):
+        log.warning("%s: Zenoh multicast scouting is on: the session announces itself on the network", where)
 
 
 @dataclass(frozen=True)
@@ -125,9 +233,17 @@ class TelemetryConfig:
     hold_until_subscriber_s: float = 0.0
     publisher_nice: int = 10
     publisher_cpus: tuple[int, ...] = field(default_factory=tuple)
+    zenoh_mode: str = ""                  # "" = peer, or what zenoh_config says
+    zenoh_config: str = ""                # path of a Zenoh JSON5 configuration file
+    # Which of "mode", "listen", "connect" were set explicitly (TOML keys or options), so
+    # that they win over a zenoh_config file; filled in by from_mapping.
+    zenoh_explicit: tuple[str, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
         where = "[telemetry]"
+        if self.zenoh_mode not in ("", *ZENOH_MODES):
+            raise ConfigError(f"{where} zenoh_mode = {self.zenoh_mode!r}: use one of {', '.join(ZENOH_MODES)}")
+        file_tree = load_zenoh_config_file(self.zenoh_config, what=f"{where} zenoh_config") if self.zenoh_config else None
         try:
             validate_robot_name(self.robot)
         except ValueError as exc:
@@ -136,7 +252,12 @@ class TelemetryConfig:
             _check_endpoint(ep, f"{where} listen")
         for ep in self.connect:
             _check_endpoint(ep, f"{where} connect")
-        if not self.listen and not self.connect:
+        if file_tree is None and self.zenoh_mode == "client" and not self.connect:
+            raise ConfigError(
+                f"{where}: a Zenoh client listens nowhere and reaches others only through what it "
+                f"connects to; give the router's endpoint (connect = [...] or --telemetry-connect E)"
+            )
+        if file_tree is None and not self.listen and not self.connect:
             raise ConfigError(
                 f"{where}: both listen and connect are empty, so no bridge could ever reach the "
                 f"publisher; set listen = [{DEFAULT_ENDPOINT!r}] (the default) or enabled = false"
@@ -160,9 +281,19 @@ class TelemetryConfig:
             raise ConfigError(f"{where} publisher_nice = {self.publisher_nice}: use 0..19")
         if any((not isinstance(c, int)) or c < 0 for c in self.publisher_cpus):
             raise ConfigError(f"{where} publisher_cpus = {list(self.publisher_cpus)}: use CPU numbers >= 0")
-        for ep in self.listen:
-            if not endpoint_is_local(ep):
-                log.warning("telemetry publisher will listen on %s, which is reachable from other machines", ep)
+        if file_tree is not None:
+            warn_if_not_local(self.zenoh_tree(file_tree), self.zenoh_config)
+        else:
+            for ep in self.listen if self.zenoh_mode != "client" else ():
+                if not endpoint_is_local(ep):
+                    log.warning("telemetry publisher will listen on %s, which is reachable from other machines", ep)
+
+    def zenoh_tree(self, file_tree: Mapping | None = None) -> dict:
+        """The publisher's Zenoh configuration (:func:`zenoh_config_tree`)."""
+        if file_tree is None and self.zenoh_config:
+            file_tree = load_zenoh_config_file(self.zenoh_config)
+        return zenoh_config_tree(listen=self.listen, connect=self.connect, mode=self.zenoh_mode,
+                                 file_tree=file_tree, explicit=self.zenoh_explicit)
 
     @classmethod
     def from_mapping(cls, table: Mapping | None, *, where: str = "[telemetry]") -> "TelemetryConfig":
@@ -171,7 +302,12 @@ class TelemetryConfig:
             return cls()
         if not isinstance(table, Mapping):
             raise ConfigError(f"{where} must be a table, got {type(table).__name__}")
-        known = {f.name: f for f in fields(cls)}
+        known = {f.name: f for f in fields(cls) if f.name != "zenoh_explicit"}
+        table = dict(table)
+        explicit = table.pop("zenoh_explicit", None)
+        if explicit is None:
+            explicit = [name for key, name in (("zenoh_mode", "mode"), ("listen", "listen"), ("connect", "connect"))
+                        if key in table]
         unknown = sorted(set(table) - set(known))
         if unknown:
             raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known keys: {', '.join(known)}")
@@ -196,11 +332,11 @@ class TelemetryConfig:
             elif isinstance(default, str) and not isinstance(value, str):
                 raise ConfigError(f"{where} {key} must be a string, got {value!r}")
             kwargs[key] = value
-        return cls(**kwargs)
+        return cls(**kwargs, zenoh_explicit=tuple(explicit))
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        for k in ("listen", "connect", "publisher_cpus"):
+        for k in ("listen", "connect", "publisher_cpus", "zenoh_explicit"):
             d[k] = list(d[k])
         return d
 
@@ -214,19 +350,48 @@ class BridgeEndpoints:
 
     connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
     listen: tuple[str, ...] = ()
+    mode: str = ""                        # "" = peer, or what zenoh_config says
+    zenoh_config: str = ""                # path of a Zenoh JSON5 configuration file
+    explicit: tuple[str, ...] = ()        # of "mode", "listen", "connect": given as options, win over the file
 
     def __post_init__(self) -> None:
         for ep in self.connect:
             _check_endpoint(ep, "--endpoint")
         for ep in self.listen:
             _check_endpoint(ep, "--listen")
+        if self.mode not in ("", *ZENOH_MODES):
+            raise ConfigError(f"--zenoh-mode {self.mode!r}: use one of {', '.join(ZENOH_MODES)}")
+        file_tree = load_zenoh_config_file(self.zenoh_config) if self.zenoh_config else None
+        if file_tree is not None:
+            warn_if_not_local(self.zenoh_tree(file_tree), self.zenoh_config)
+            return
         if not self.connect and not self.listen:
             raise ConfigError(f"no endpoint to reach the controller: pass --endpoint (default {DEFAULT_ENDPOINT})")
+        if self.mode == "client" and not self.connect:
+            raise ConfigError("--zenoh-mode client listens nowhere: give the endpoint to connect to with --endpoint E")
+
+    def zenoh_tree(self, file_tree: Mapping | None = None) -> dict:
+        """The bridge's Zenoh configuration (:func:`zenoh_config_tree`)."""
+        if file_tree is None and self.zenoh_config:
+            file_tree = load_zenoh_config_file(self.zenoh_config)
+        return zenoh_config_tree(listen=self.listen, connect=self.connect, mode=self.mode,
+                                 file_tree=file_tree, explicit=self.explicit)
+
+    def zenoh(self):
+        """The ``zenoh.Config`` of the bridge's session."""
+        return make_zenoh_config(listen=self.listen, connect=self.connect, mode=self.mode,
+                                 zenoh_config=self.zenoh_config, explicit=self.explicit)
 
     @classmethod
-    def from_args(cls, connect: Sequence[str] | None, listen: Sequence[str] | None = None) -> "BridgeEndpoints":
-        return cls(connect=tuple(connect) if connect else (() if listen else (DEFAULT_ENDPOINT,)),
-                   listen=tuple(listen or ()))
+    def from_args(cls, connect: Sequence[str] | None, listen: Sequence[str] | None = None, *,
+                  mode: str | None = None, zenoh_config: str | None = None) -> "BridgeEndpoints":
+        explicit = tuple(name for name, given in (("mode", mode), ("listen", listen), ("connect", connect)) if given)
+        if zenoh_config and not connect:
+            connect_eps: tuple[str, ...] = ()  # the file says where to connect
+        else:
+            connect_eps = tuple(connect) if connect else (() if listen else (DEFAULT_ENDPOINT,))
+        return cls(connect=connect_eps, listen=tuple(listen or ()), mode=mode or "",
+                   zenoh_config=zenoh_config or "", explicit=explicit)
 
 
 def add_publisher_arguments(parser) -> None:
@@ -239,12 +404,36 @@ def add_publisher_arguments(parser) -> None:
                    help="Zenoh endpoint the telemetry publisher connects to (e.g. a router), repeatable")
     g.add_argument("--telemetry-robot", metavar="NAME", help="robot name in the key expressions edcal/<NAME>/...")
     g.add_argument("--no-telemetry", action="store_true", help="do not publish telemetry")
+    add_zenoh_arguments(g)
+
+
+def add_zenoh_arguments(g) -> None:
+    """``--zenoh-config PATH`` and ``--zenoh-mode MODE``, for every command that opens a session."""
+    g.add_argument("--zenoh-config", metavar="PATH",
+                   help="Zenoh configuration file (JSON5, as Zenoh spells it: mode, connect, listen, scouting, ...); "
+                        "its keys win over the defaults (loopback, multicast scouting off), the endpoint and mode "
+                        "options over the file")
+    g.add_argument("--zenoh-mode", choices=ZENOH_MODES,
+                   help="Zenoh session mode (default peer; client to go through a Zenoh router)")
 
 
 def apply_publisher_arguments(config: TelemetryConfig, args) -> TelemetryConfig:
     """``config`` (from the TOML table) with the command-line overrides of
     :func:`add_publisher_arguments` applied and validated."""
     table = config.to_dict()
+    explicit = set(table["zenoh_explicit"])
+    if getattr(args, "zenoh_config", None):
+        table["zenoh_config"] = args.zenoh_config
+    if getattr(args, "zenoh_mode", None):
+        table["zenoh_mode"] = args.zenoh_mode
+        explicit.add("mode")
+    if getattr(args, "telemetry_listen", None):
+        explicit.add("listen")
+    if getattr(args, "telemetry_connect", None):
+        explicit.add("connect")
+    if table["zenoh_mode"] == "client" and not getattr(args, "telemetry_listen", None):
+        table["listen"] = []  # a client listens nowhere
+    table["zenoh_explicit"] = sorted(explicit)
     if getattr(args, "telemetry_listen", None):
         table["listen"] = list(args.telemetry_listen)
         if not getattr(args, "telemetry_connect", None):

@@ -170,7 +170,10 @@ class _Publisher:
         import zenoh
 
         robot = self.meta["robot"]
-        self.session = zenoh.open(make_zenoh_config(listen=self.cfg["listen"], connect=self.cfg["connect"]))
+        self.session = zenoh.open(make_zenoh_config(
+            listen=self.cfg["listen"], connect=self.cfg["connect"], mode=self.cfg.get("zenoh_mode", ""),
+            zenoh_config=self.cfg.get("zenoh_config", ""), explicit=self.cfg.get("zenoh_explicit", ()),
+        ))
         # BLOCK: a slow subscriber back-pressures this process, never the loop (the ring
         # absorbs it, and overflow is counted there), instead of Zenoh silently dropping.
         self.pub = self.session.declare_publisher(
