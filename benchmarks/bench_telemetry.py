@@ -295,6 +295,15 @@ def _matched(pub: TelemetryPublisher) -> bool:
     return w is not None and w.header(R.MATCHED) == 1
 
 
+def _cpu_seconds(pid: int | None) -> float | None:
+    """User + system CPU time of process ``pid`` so far (Linux /proc), None if unreadable."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, TypeError):
+        return None
+
+
 def realtime_run(seconds: float, rate: float, tmp: Path) -> dict:
     n = int(seconds * rate)
     ep = f"unixsock-stream/{tmp / 'rt.sock'}"
@@ -307,13 +316,18 @@ def realtime_run(seconds: float, rate: float, tmp: Path) -> dict:
     deadline = time.monotonic() + 30
     while not _matched(pub) and time.monotonic() < deadline:
         time.sleep(0.01)
+    cpu0, t0 = _cpu_seconds(pub.pid), time.perf_counter()
     res = paced_loop(lambda k: pub.push(recs, k), n, rate)
+    # Read before close(): the publisher's CPU while the loop ran (encoding and puts included),
+    # not its start-up (imports, session open) nor its draining of the tail.
+    cpu1, t1 = _cpu_seconds(pub.pid), time.perf_counter()
     stats = pub.close()
     out, err = rec.communicate(timeout=300)
     bridge = json.loads(out) if out.strip() else {"error": err[-500:]}
     return {"seconds": seconds, "rate_hz": rate, "loop": res, "publisher": stats.to_dict(),
             "bridge_rows_written": bridge.get("rows_written"), "bridge_loss": bridge.get("loss"),
-            "rrd_bytes": rrd.stat().st_size if rrd.exists() else None}
+            "rrd_bytes": rrd.stat().st_size if rrd.exists() else None,
+            "publisher_cpu_s_per_s": None if cpu0 is None or cpu1 is None else round((cpu1 - cpu0) / (t1 - t0), 4)}
 
 
 def main() -> int:
@@ -324,6 +338,7 @@ def main() -> int:
     ap.add_argument("--rows", type=int, default=200_000, help="rows for the throughput parts")
     ap.add_argument("--quick", action="store_true", help="1 s variants, 5 s run, 50k rows")
     ap.add_argument("--no-competitor", action="store_true", help="do not load the other CPU")
+    ap.add_argument("--only", choices=("loop", "throughput", "realtime"), help="run this part only")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     if args.quick:
@@ -339,14 +354,17 @@ def main() -> int:
             os.sched_setaffinity(0, {loop_cpu})
         with tempfile.TemporaryDirectory(prefix="bench_tlm_") as d:
             tmp = Path(d)
-            report["loop_cost"] = loop_cost(args.seconds, args.rate, tmp)
+            if args.only in (None, "loop"):
+                report["loop_cost"] = loop_cost(args.seconds, args.rate, tmp)
             if cpus:
                 os.sched_setaffinity(0, set(cpus))
-            report["writer"] = writer_throughput(args.rows, 2500, tmp)
-            report["pipeline"] = pipeline_throughput(args.rows, tmp)
+            if args.only in (None, "throughput"):
+                report["writer"] = writer_throughput(args.rows, 2500, tmp)
+                report["pipeline"] = pipeline_throughput(args.rows, tmp)
             if loop_cpu is not None:
                 os.sched_setaffinity(0, {loop_cpu})
-            report["realtime_run"] = realtime_run(args.run_seconds, args.rate, tmp)
+            if args.only in (None, "realtime"):
+                report["realtime_run"] = realtime_run(args.run_seconds, args.rate, tmp)
     finally:
         if competitor is not None:
             competitor.kill()
@@ -360,6 +378,15 @@ def main() -> int:
 
 def _print(r: dict) -> None:
     print(f"row size {r['row_bytes']} B; CPUs {r['cpus']}; competitor busy on CPU {r['competitor_cpu']}")
+    if "loop_cost" in r:
+        _print_loop(r)
+    if "writer" in r:
+        _print_throughput(r)
+    if "realtime_run" in r:
+        _print_realtime(r)
+
+
+def _print_loop(r: dict) -> None:
     print("\n1. loop-side cost per cycle [us]; stalls/s = times the loop lost > 100 us between wake-ups")
     print(f"   {'variant':10s} {'p50':>7s} {'p90':>7s} {'p99':>7s} {'p99.9':>7s} {'max':>8s} {'stalls/s':>9s} {'late max':>9s}")
     for name, v in r["loop_cost"].items():
@@ -367,6 +394,9 @@ def _print(r: dict) -> None:
         print(f"   {name:10s} {c['p50']:7.2f} {c['p90']:7.2f} {c['p99']:7.2f} {c['p99.9']:7.2f} {c['max']:8.1f} "
               f"{v['stalls_over_100us_per_s']:9.1f} {v['late_max_us']:9.1f}"
               + (f"   stats: dropped {v['stats']['dropped']}, published {v['stats']['published']}" if "stats" in v else ""))
+
+
+def _print_throughput(r: dict) -> None:
     w = r["writer"]
     print(f"\n2. RecordingWriter -> .rrd: {w['rows_per_s']} rows/s wall, {w['rows_per_cpu_s']} rows per CPU-s, "
           f"{w['bytes_per_row']} B/row (blocks of {w['block_rows']})")
@@ -374,6 +404,9 @@ def _print(r: dict) -> None:
     print(f"   publisher -> zenoh -> edcal record -> .rrd, as fast as possible: {p['rows_per_s_end_to_end']} rows/s "
           f"({p['rows']} rows in {p['wall_s']} s; written {p['bridge_rows_written']}, "
           f"lost: {(p['bridge_loss'] or {}).get('lost')})")
+
+
+def _print_realtime(r: dict) -> None:
     rt = r["realtime_run"]
     loss = rt["bridge_loss"] or {}
     print(f"\n3. {rt['seconds']:g} s at {rt['rate_hz']:g} Hz through the whole path: written {rt['bridge_rows_written']} of "
@@ -382,6 +415,7 @@ def _print(r: dict) -> None:
     c = rt["loop"]["cost_us"]
     print(f"   push cost in that run: p50 {c['p50']} p99 {c['p99']} p99.9 {c['p99.9']} max {c['max']} us; "
           f"stalls/s {rt['loop']['stalls_over_100us_per_s']}; .rrd {rt['rrd_bytes']} bytes")
+    print(f"   publisher process CPU while the loop ran: {rt['publisher_cpu_s_per_s']} CPU-s per s of run")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import numpy as np
 from rt_controller.telemetry.config import BridgeEndpoints
 from rt_controller.telemetry.record import CYCLE_DTYPE
 from rt_controller.telemetry.wire import (
+    MAGIC,
     BatchHeader,
     WireFormatError,
     decode_header,
@@ -181,22 +182,17 @@ class TelemetryBridge:
 
     # -- the data path -----------------------------------------------------------------
     def _handle_payload(self, payload: bytes, now: float) -> None:
+        if bytes(payload[:4]) != MAGIC:
+            self._handle_arrow(payload, now)
+            return
+        # Wire version 1 (the EDTL header and packed rows), still read for older publishers.
         try:
             header = decode_header(payload)
         except WireFormatError as exc:
             self.loss.malformed += 1
             self._warn_once("malformed", f"ignored a sample that is not a telemetry batch: {exc}")
             return
-        if self._run_id is None:
-            self._run_id = header.run_id
-            if self.meta is not None and int(self.meta.get("run_id", -1)) != header.run_id:
-                self.meta = None  # a header of an earlier run; wait for this run's
-                self.loss.expected_last_batch_seq = None
-            self._take_meta()
-        elif header.run_id != self._run_id:
-            self.loss.other_run += 1
-            self._warn_once("other_run", "batches of another run arrived (controller restarted?); "
-                                         "they are not recorded, start a new recording for that run")
+        if not self._accept_run(header):
             return
         if self._dtype is None:
             dt = self._dtype_for(header)
@@ -216,6 +212,45 @@ class TelemetryBridge:
             self.loss.malformed += 1
             self._warn_once("malformed", f"ignored a batch: {exc}")
             return
+        self._accept_rows(header, rows, now)
+
+    def _handle_arrow(self, payload: bytes, now: float) -> None:
+        """Wire version 2: an Arrow IPC stream per batch (rt_controller.telemetry.arrow_wire)."""
+        # Imported on the first batch: `edcal --help` loads this module and needs no pyarrow.
+        from rt_controller.telemetry.arrow_wire import decode_batch
+
+        try:
+            header, rows = decode_batch(payload)
+        except WireFormatError as exc:
+            self.loss.malformed += 1
+            self._warn_once("malformed", f"ignored a sample that is not a telemetry batch: {exc}")
+            return
+        if not self._accept_run(header):
+            return
+        if self._dtype is None:
+            self._dtype = rows.dtype
+        elif rows.dtype != self._dtype:
+            self.loss.malformed += 1
+            self._warn_once("schema", "a batch's columns differ from the run's first batch; ignored")
+            return
+        self._accept_rows(header, rows, now)
+
+    def _accept_run(self, header: BatchHeader) -> bool:
+        """Whether a batch belongs to the run this bridge records (the first one it saw)."""
+        if self._run_id is None:
+            self._run_id = header.run_id
+            if self.meta is not None and int(self.meta.get("run_id", -1)) != header.run_id:
+                self.meta = None  # a header of an earlier run; wait for this run's
+                self.loss.expected_last_batch_seq = None
+            self._take_meta()
+        elif header.run_id != self._run_id:
+            self.loss.other_run += 1
+            self._warn_once("other_run", "batches of another run arrived (controller restarted?); "
+                                         "they are not recorded, start a new recording for that run")
+            return False
+        return True
+
+    def _accept_rows(self, header: BatchHeader, rows: np.ndarray, now: float) -> None:
         if not self.loss.observe(header, rows["cycle"]):
             return
         self._pending.append(rows)

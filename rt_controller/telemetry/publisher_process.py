@@ -28,15 +28,7 @@ import numpy as np
 
 from rt_controller.telemetry import ring as R
 from rt_controller.telemetry.config import available_cpus, make_zenoh_config
-from rt_controller.telemetry.wire import (
-    HEADER_SIZE,
-    dtype_from_schema,
-    encode_meta,
-    meta_key,
-    pack_header,
-    schema_hash,
-    telemetry_key,
-)
+from rt_controller.telemetry.wire import dtype_from_schema, encode_meta, meta_key, telemetry_key
 
 log = logging.getLogger("edcal.telemetry.publisher")
 
@@ -151,11 +143,9 @@ class _Publisher:
         self.dtype = reader.dtype
         self.meta = dict(spec["meta"])
         self.run_id = int(spec["run_id"])
-        self.schema = schema_hash(self.dtype)
         self.batch_rows = int(self.cfg["batch_rows"])
-        rs = self.dtype.itemsize
-        self.buf = bytearray(HEADER_SIZE + self.batch_rows * rs)
-        self.rows = np.ndarray((self.batch_rows,), dtype=self.dtype, buffer=memoryview(self.buf)[HEADER_SIZE:])
+        self.rows = np.zeros(self.batch_rows, dtype=self.dtype)
+        self.encoder = None
         self.batch_seq = 0
         self.published_rows = 0
         self.errors = 0
@@ -169,7 +159,12 @@ class _Publisher:
         # reports it through the ring's status, which the controller reads.
         import zenoh
 
+        # Imported here, in this process only (the controller's process never loads pyarrow),
+        # and reported like a session that cannot open if it is missing.
+        from rt_controller.telemetry.arrow_wire import BatchEncoder
+
         robot = self.meta["robot"]
+        self.encoder = BatchEncoder(self.dtype, robot=robot, run_id=self.run_id, max_rows=self.batch_rows)
         self.session = zenoh.open(make_zenoh_config(
             listen=self.cfg["listen"], connect=self.cfg["connect"], mode=self.cfg.get("zenoh_mode", ""),
             zenoh_config=self.cfg.get("zenoh_config", ""), explicit=self.cfg.get("zenoh_explicit", ()),
@@ -221,19 +216,9 @@ class _Publisher:
         n = self.reader.read_into(self.rows, min(max_rows, self.batch_rows))
         if n == 0:
             return 0
-        first = int(self.rows[0]["cycle"])
-        pack_header(
-            self.buf,
-            schema=self.schema,
-            run_id=self.run_id,
-            batch_seq=self.batch_seq,
-            first_cycle=first,
-            count=n,
-            row_size=self.dtype.itemsize,
-            ring_dropped=self.reader.dropped,
-        )
+        # Arrow IPC (rt_controller.telemetry.arrow_wire), encoded here and never in the loop.
+        payload = self.encoder.encode(self.rows[:n], batch_seq=self.batch_seq, ring_dropped=self.reader.dropped).to_pybytes()
         self.last_cycle = int(self.rows[n - 1]["cycle"])
-        payload = bytes(memoryview(self.buf)[: HEADER_SIZE + n * self.dtype.itemsize])
         # The sequence number advances even if the put fails, so a subscriber sees the gap.
         self.batch_seq += 1
         try:
