@@ -186,13 +186,8 @@ class TelemetryBridge:
             self._handle_arrow(payload, now)
             return
         # Wire version 1 (the EDTL header and packed rows), still read for older publishers.
-        try:
-            header = decode_header(payload)
-        except WireFormatError as exc:
-            self.loss.malformed += 1
-            self._warn_once("malformed", f"ignored a sample that is not a telemetry batch: {exc}")
-            return
-        if not self._accept_run(header):
+        header = self._decoded(decode_header, payload)
+        if header is None or not self._accept_run(header):
             return
         if self._dtype is None:
             dt = self._dtype_for(header)
@@ -219,14 +214,10 @@ class TelemetryBridge:
         # Imported on the first batch: `edcal --help` loads this module and needs no pyarrow.
         from rt_controller.telemetry.arrow_wire import decode_batch
 
-        try:
-            header, rows = decode_batch(payload)
-        except WireFormatError as exc:
-            self.loss.malformed += 1
-            self._warn_once("malformed", f"ignored a sample that is not a telemetry batch: {exc}")
+        decoded = self._decoded(decode_batch, payload)
+        if decoded is None or not self._accept_run(decoded[0]):
             return
-        if not self._accept_run(header):
-            return
+        header, rows = decoded
         if self._dtype is None:
             self._dtype = rows.dtype
         elif rows.dtype != self._dtype:
@@ -234,6 +225,15 @@ class TelemetryBridge:
             self._warn_once("schema", "a batch's columns differ from the run's first batch; ignored")
             return
         self._accept_rows(header, rows, now)
+
+    def _decoded(self, decode, payload):
+        """``decode(payload)``, or None with the sample counted as malformed."""
+        try:
+            return decode(payload)
+        except WireFormatError as exc:
+            self.loss.malformed += 1
+            self._warn_once("malformed", f"ignored a sample that is not a telemetry batch: {exc}")
+            return None
 
     def _accept_run(self, header: BatchHeader) -> bool:
         """Whether a batch belongs to the run this bridge records (the first one it saw)."""
