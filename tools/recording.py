@@ -192,6 +192,14 @@ class RecordingWriter:
             rr.log(e.path, S.series_style(e.path, e.names), static=True, recording=recording)
         for path, names, _unit, _doc in S.DERIVED_ENTITIES:
             rr.log(path, S.series_style(path, names), static=True, recording=recording)
+        # Imported here: it loads the robot model (numba), which only a writer needs.
+        from tools import mechanism
+
+        self._mechanism = mechanism
+        self._draws_mechanism = all(f in dtype.names for f in ("q", "q_d", "pose", "pose_d"))
+        if self._draws_mechanism:
+            mechanism.log_styles(recording)
+        self._geometry = mechanism.geometry_from_meta(None)
         if meta is not None:
             self.set_meta(meta)
 
@@ -199,6 +207,7 @@ class RecordingWriter:
         """Store the run header (static, so it can arrive at any time and is stored once)."""
         rr = self._rr
         self.meta = dict(meta)
+        self._geometry = self._mechanism.geometry_from_meta(self.meta)
         rr.log(S.META_ENTITY, _text(json.dumps(self.meta, indent=1)), static=True, recording=self.rec)
         rr.log(S.SUMMARY_ENTITY, _text(_meta_markdown(self.meta), "markdown"), static=True, recording=self.rec)
 
@@ -222,6 +231,8 @@ class RecordingWriter:
             rr.send_columns(S.ERROR_XY_ENTITY, indexes=idx, columns=_scalars_column(err[:, :2] * 1e3), recording=self.rec)
             rr.send_columns(S.ERROR_ALPHA_ENTITY, indexes=idx, columns=_scalars_column(np.degrees(err[:, 2])),
                             recording=self.rec)
+        if self._draws_mechanism and self._geometry is not None:
+            self._mechanism.send(self.rec, self._geometry, rows, idx)
         lumped = (self.meta or {}).get("theta_lumped")
         if lumped is not None:
             ends = rows[[0, n - 1]] if n > 1 else rows[[0]]
@@ -363,7 +374,9 @@ def read_rrd(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
         records["cycle"] = cycles
         if "time" in dtype.names:
             records["time"] = times / 1e9
-        for e in entities:
+        present = {e.field for e in entities if e.path in parts}
+        legacy = [e for e in S.LEGACY_ENTITIES if e.field in dtype.names and e.field not in present]
+        for e in entities + legacy:
             if e.path not in parts:
                 continue
             c, _t, v = _merge(parts[e.path])

@@ -65,15 +65,24 @@ RECORD_ENTITIES: tuple[RecordEntity, ...] = (
                  "estimated lumped platform mass m_tp (eq. 52)"),
     RecordEntity("params/I_tp/estimate", "theta_hat", (1,), ("I_tp estimate",), "kg m^2",
                  "estimated lumped platform inertia I_tp (eq. 52)"),
-    RecordEntity("pose/measured", "pose", None, ("x", "y", "alpha"), "m, m, rad",
-                 "platform pose, forward kinematics of measured q"),
-    RecordEntity("pose/desired", "pose_d", None, ("x_d", "y_d", "alpha_d"), "m, m, rad",
-                 "desired platform pose X_d (eq. 41)"),
+    # The pose split by unit, so that a plot never puts metres and radians on one axis.
+    RecordEntity("pose/xy/measured", "pose", (0, 1), ("x", "y"), "m",
+                 "platform position, forward kinematics of measured q"),
+    RecordEntity("pose/xy/desired", "pose_d", (0, 1), ("x_d", "y_d"), "m", "desired platform position (eq. 41)"),
+    RecordEntity("pose/alpha/measured", "pose", (2,), ("alpha",), "rad",
+                 "platform orientation, forward kinematics of measured q"),
+    RecordEntity("pose/alpha/desired", "pose_d", (2,), ("alpha_d",), "rad", "desired platform orientation (eq. 41)"),
     RecordEntity("gains/kp", "kp", None, _joint_names("kp"), "N m/rad", "proportional gains in effect (eq. 13a)"),
     RecordEntity("gains/kv", "kv", None, _joint_names("kv"), "N m s/rad", "derivative gains in effect (eq. 13b)"),
     RecordEntity("timing/period", "period_us", None, ("period",), "us", "time since the previous cycle started"),
     RecordEntity("timing/compute", "compute_us", None, ("compute",), "us", "time in the control law"),
     RecordEntity("timing/latency", "latency_us", None, ("latency",), "us", "SYNC sent -> command sent"),
+)
+
+#: Where earlier recordings kept a field, read when the field's current entities are absent.
+LEGACY_ENTITIES: tuple[RecordEntity, ...] = (
+    RecordEntity("pose/measured", "pose", None, ("x", "y", "alpha"), "m, m, rad", "platform pose (before the split by unit)"),
+    RecordEntity("pose/desired", "pose_d", None, ("x_d", "y_d", "alpha_d"), "m, m, rad", "desired pose (before the split by unit)"),
 )
 
 #: Fields carried by the timelines rather than by an entity.
@@ -90,8 +99,13 @@ DERIVED_ENTITIES: tuple[tuple[str, tuple[str, ...], str, str], ...] = (
     (LUMPED_ENTITIES[1], ("I_tp lumped",), "kg m^2", "lumped I_tp from the run header (reference)"),
 )
 
+#: The robot drawn as line strips (tools.mechanism), one row per cycle when the geometry is known.
+MECHANISM_ENTITIES = ("mechanism/measured/legs", "mechanism/measured/platform",
+                      "mechanism/desired/legs", "mechanism/desired/platform")
+
 #: Entities with exactly one row per control cycle.
-PER_CYCLE_ENTITIES: tuple[str, ...] = tuple(e.path for e in RECORD_ENTITIES) + (ERROR_XY_ENTITY, ERROR_ALPHA_ENTITY)
+PER_CYCLE_ENTITIES: tuple[str, ...] = (tuple(e.path for e in RECORD_ENTITIES) + (ERROR_XY_ENTITY, ERROR_ALPHA_ENTITY)
+                                       + MECHANISM_ENTITIES)
 
 
 def extra_entity(field: str) -> RecordEntity:
@@ -138,22 +152,25 @@ def blueprint(*, show_torque_input: bool = True):
     i_tp = lambda: ts("params/I_tp", "I_tp [kg m^2]: estimate and lumped value (Fig. 8)")  # noqa: E731
     tq = lambda: ts("torque/projected", "Torques after projection Gamma* [N m] (Fig. 9)")  # noqa: E731
     timing = lambda: ts("timing", "Loop timing: period, compute, latency [us]")  # noqa: E731
+    # The robot at the time cursor: measured legs and platform, the desired ones as a ghost.
+    robot = lambda: rrb.Spatial2DView(origin="mechanism", name="Robot [mm]: measured, desired as ghost")  # noqa: E731
     torques = [tq()]
     if show_torque_input:
         torques.append(ts("torque/input", "Torques before projection Gamma_input [N m]"))
     return rrb.Blueprint(
         rrb.Tabs(
-            rrb.Grid(err_xy(), err_a(), m_tp(), i_tp(), tq(), timing(), name="Overview"),
+            rrb.Grid(robot(), err_xy(), err_a(), m_tp(), i_tp(), tq(), name="Overview"),
+            rrb.Horizontal(robot(), rrb.Vertical(err_xy(), err_a()), column_shares=[1, 1], name="Robot"),
             rrb.Vertical(err_xy(), err_a(), name="Tracking errors"),
             rrb.Vertical(m_tp(), i_tp(), name="Parameters"),
             rrb.Vertical(*torques, name="Torques"),
             rrb.Vertical(ts("gains/kp", "Gains kp [N m/rad] (eq. 13a)"),
                          ts("gains/kv", "Gains kv [N m s/rad] (eq. 13b)"), name="Gains"),
             rrb.Vertical(timing(), name="Timing"),
-            rrb.Grid(ts("joints/q", "q [rad]"), ts("joints/q_d", "q_d [rad]"),
+            rrb.Grid(ts("joints/q", "q [rad]"), ts("joints/q_d", "q_d [rad]"), ts("joints/q_dot", "q_dot [rad/s]"),
                      ts("joints/e", "e = q_d - q [rad]"), ts("joints/r", "r [rad/s]"), name="Joints"),
-            rrb.Grid(ts("pose/measured", "pose x, y [m], alpha [rad]"),
-                     ts("pose/desired", "pose_d x, y [m], alpha [rad]"),
+            rrb.Grid(ts("pose/xy", "x, y and x_d, y_d [m]"),
+                     ts("pose/alpha", "alpha and alpha_d [rad]"),
                      rrb.TextDocumentView(origin=SUMMARY_ENTITY, name="Run"),
                      name="Pose and run"),
         ),

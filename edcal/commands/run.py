@@ -129,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
         "rate_hz": probe.config.rate_hz,
         "theta_lumped": [float(x) for x in probe.desc.lumped_theta(args.scenario)],
         "description": probe.desc.name,
+        "geometry": [float(v) for v in probe.desc.geometry()],  # for the robot drawn in Rerun
         "mode": "lockstep" if args.lockstep else "realtime",
     }
     budget = check_bus_budget(args.interface, args.channel, probe.config.rate_hz, args.bitrate, args.data_bitrate, args.fd, args.force)
@@ -201,7 +202,8 @@ def run_torque_off(args) -> int:
     desc = load_description(args.robot)
     rate = args.rate if args.rate is not None else load_controller_config("pd", args.controller_config).rate_hz
     publisher = start_telemetry(args, {"controller": "none (torque off)", "scenario": "commissioning", "rate_hz": rate,
-                                       "theta_lumped": [float(x) for x in desc.lumped_theta()], "description": desc.name, "mode": "torque-off"})
+                                       "theta_lumped": [float(x) for x in desc.lumped_theta()], "description": desc.name, "mode": "torque-off",
+                                       "geometry": [float(v) for v in desc.geometry()]})
     telemetry = _Telemetry(publisher) if publisher is not None else None
     quiet = args.quiet or args.json == "-"
     err = sys.stderr.fileno()
