@@ -118,4 +118,4 @@ def test_write_report_groups_by_scenario(tmp_path):
     runs = {"dcal": run_with_errors(1000, 3e-4, 4e-4, 0.04), "dcal payload": run_with_errors(1000, 4e-4, 4e-4, 0.05)}
     res = write_report(runs, {"dcal": {"scenario": "nominal"}, "dcal payload": {"scenario": "payload"}}, tmp_path)
     assert [s["scenario"] for s in res["scenarios"]] == ["nominal", "payload"]
-    assert (tmp_path / "payload_fig6_cartesian_errors.png").exists()
+    assert (tmp_path / "payload_fig10_cartesian_errors.png").exists()  # the paper numbers the payload figures 10-13

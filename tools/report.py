@@ -1,7 +1,9 @@
 """Paper-style figures and tables from cycle records (one records array per controller).
 
-- :func:`write_figures` -> PNGs like the paper's Figs. 6-9: Cartesian errors over the run and
-  zoomed on 11-14 s, estimated m_tp / I_tp with their lumped values, torques zoomed on 11-14 s.
+- :func:`write_figures` -> PNGs like the paper's Figs. 6-9 (nominal) and 10-13 (payload):
+  Cartesian errors over the run and zoomed on 11-14 s, estimated m_tp / I_tp with their lumped
+  and best-fit values, torques zoomed on 11-14 s. DCAL and EDCAL are told apart by colour and
+  line style, in the paper's legend order (DCAL, then EDCAL), DCAL drawn first.
 - :func:`rmse_rows` / :func:`markdown_table` -> Tables 3/4: RMSE_xy [m], RMSE_alpha [deg] per
   controller and the change relative to the baseline (DCAL when present).
 - :func:`write_report` -> both, plus ``report.md`` linking them.
@@ -27,6 +29,36 @@ from rt_controller.telemetry.metrics import change_percent, rmse_alpha_deg, rmse
 
 ZOOM_S = (11.0, 14.0)
 _COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b")
+_LINESTYLES = ("-", "--", ":", "-.")
+#: The paper's controllers: legend order, label and style. DCAL (the baseline) solid and wider,
+#: drawn first; EDCAL dashed on top of it, so both stay visible where they overlap.
+_PAPER_RUNS = {
+    "dcal": ("DCAL", {"color": "#1f77b4", "ls": "-", "lw": 1.3}),
+    "edcal": ("EDCAL", {"color": "#d62728", "ls": "--", "lw": 0.9}),
+    "pd": ("PD", {"color": "#2ca02c", "ls": ":", "lw": 1.0}),
+}
+#: Figure numbers of the paper per scenario: errors, errors zoomed, parameters, torques zoomed.
+PAPER_FIGURES = {"nominal": (6, 7, 8, 9), "payload": (10, 11, 12, 13)}
+
+
+def run_styles(names: Sequence[str]) -> list[tuple[str, str, dict]]:
+    """``(name, legend label, matplotlib style)`` per run, in the paper's legend order (DCAL,
+    EDCAL, PD, then the others as given); a run is known by the first word of its name."""
+    key = lambda n: n.lower().split()[0] if n.strip() else n  # noqa: E731
+    order = list(_PAPER_RUNS)
+    ranked = sorted(names, key=lambda n: (order.index(key(n)) if key(n) in order else len(order), list(names).index(n)))
+    out = []
+    others = 0
+    for n in ranked:
+        if key(n) in _PAPER_RUNS:
+            label, style = _PAPER_RUNS[key(n)]
+            rest = n.strip()[len(key(n)):]
+            out.append((n, label + rest, dict(style)))
+        else:
+            i = others
+            others += 1
+            out.append((n, n, {"color": _COLORS[(3 + i) % len(_COLORS)], "ls": _LINESTYLES[i % len(_LINESTYLES)], "lw": 1.0}))
+    return out
 
 
 def _check_runs(runs: Mapping[str, np.ndarray]) -> None:
@@ -120,7 +152,12 @@ def _save(fig, path: Path) -> Path:
 
 
 def _window(t: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    return (t >= lo) & (t <= hi)
+    """The samples of [lo, hi] and one beyond each edge, so the line reaches the frame."""
+    m = np.zeros(len(t), bool)
+    i0 = max(int(np.searchsorted(t, lo, side="left")) - 1, 0)
+    i1 = min(int(np.searchsorted(t, hi, side="right")) + 1, len(t))
+    m[i0:i1] = True
+    return m
 
 
 def _zoom_range(runs: Mapping[str, np.ndarray], zoom: tuple[float, float]) -> tuple[float, float, str]:
@@ -148,23 +185,69 @@ def _envelope(t: np.ndarray, y: np.ndarray, max_points: int = 8000) -> tuple[np.
     rows = np.arange(bins)
     tt = np.column_stack([tb[rows, first], tb[rows, second]]).reshape(-1)
     yy = np.column_stack([yb[rows, first], yb[rows, second]]).reshape(-1)
+    # The samples that do not fill a whole bin, and the very first and last: the line spans
+    # the whole series (a window's end is not cut off) and keeps the tail's extremes.
+    tail_t, tail_y = t[m:], y[m:]
+    if len(tail_t):
+        a, b = sorted((int(tail_y.argmin()), int(tail_y.argmax())))
+        tt = np.concatenate([tt, tail_t[[a, b]]])
+        yy = np.concatenate([yy, tail_y[[a, b]]])
+    tt = np.concatenate([t[:1], tt, t[-1:]])
+    yy = np.concatenate([y[:1], yy, y[-1:]])
     return tt, yy
 
 
-def _plot_errors(runs, axes, mask_fn) -> None:
+def _plot_errors(runs, axes, mask_fn, xlim: tuple[float, float]) -> None:
     labels = ("e_x [mm]", "e_y [mm]", "e_alpha [deg]")
-    for (name, r), color in zip(runs.items(), _COLORS):
+    for name, label, style in run_styles(list(runs)):
+        r = runs[name]
         m = mask_fn(r["time"])
         t = r["time"][m]
         e = r["pose"][m] - r["pose_d"][m]
         series = (e[:, 0] * 1e3, e[:, 1] * 1e3, np.degrees(e[:, 2]))
         for ax, y in zip(axes, series):
-            ax.plot(*_envelope(t, y), color=color, lw=0.8, label=name)
+            ax.plot(*_envelope(t, y), label=label, **style)
     for ax, lab in zip(axes, labels):
         ax.set_ylabel(lab)
         ax.grid(True, alpha=0.3)
+        ax.set_xlim(*xlim)
     axes[0].legend(loc="upper right")
     axes[-1].set_xlabel("time [s]")
+
+
+def _full_range(runs: Mapping[str, np.ndarray]) -> tuple[float, float]:
+    return min(float(r["time"][0]) for r in runs.values()), max(float(r["time"][-1]) for r in runs.values())
+
+
+def figure_numbers(scenario: str | None) -> tuple[int, int, int, int]:
+    """The paper's numbers of the four figures of a scenario (payload: 10-13, else 6-9)."""
+    return PAPER_FIGURES.get(str(scenario or "nominal"), PAPER_FIGURES["nominal"])
+
+
+def parameters_figure(runs: Mapping[str, np.ndarray], meta: Mapping | None, number: int = 8, scen: str = ""):
+    """The estimated m_tp and I_tp with the lumped values (dashed) and, when the run header
+    has ``theta_effective``, the values that best fit the full model (dotted)."""
+    meta = dict(meta or {})
+    fig, axes = _figure(2, f"Estimated parameters{scen} (cf. Fig. {number})")
+    for name, label, style in run_styles(list(runs)):
+        r = runs[name]
+        for ax, j in zip(axes, (0, 1)):
+            ax.plot(*_envelope(r["time"], r["theta_hat"][:, j]), label=f"{label} estimate", **style)
+    units = ("kg", "kg m^2")
+    for key, what, ls in (("theta_lumped", "lumped", "--"), ("theta_effective", "best fit", ":")):
+        values = meta.get(key)
+        if values is None:
+            continue
+        for ax, v, lab, unit in zip(axes, values, ("m_tp", "I_tp"), units):
+            ax.axhline(float(v), color="k", ls=ls, lw=1.0, label=f"{what} {lab} = {float(v):#.3g} {unit}")
+    axes[0].set_ylabel("m_tp [kg]")
+    axes[1].set_ylabel("I_tp [kg m^2]")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right")
+        ax.set_xlim(*_full_range(runs))
+    axes[-1].set_xlabel("time [s]")
+    return fig
 
 
 def write_figures(
@@ -187,44 +270,35 @@ def write_figures(
     scen = f" ({meta['scenario']})" if meta.get("scenario") else ""
     paths: list[Path] = []
 
-    fig, axes = _figure(3, f"Cartesian tracking errors{scen} (cf. Fig. 6)")
-    _plot_errors(runs, axes, lambda t: np.ones(len(t), bool))
-    paths.append(_save(fig, out / f"{prefix}fig6_cartesian_errors.png"))
+    f_err, f_zoom, f_par, f_tq = figure_numbers(meta.get("scenario"))
+
+    fig, axes = _figure(3, f"Cartesian tracking errors{scen} (cf. Fig. {f_err})")
+    _plot_errors(runs, axes, lambda t: np.ones(len(t), bool), _full_range(runs))
+    paths.append(_save(fig, out / f"{prefix}fig{f_err}_cartesian_errors.png"))
 
     lo, hi, zlabel = _zoom_range(runs, zoom)
-    fig, axes = _figure(3, f"Cartesian tracking errors{scen}, {zlabel} (cf. Fig. 7)")
-    _plot_errors(runs, axes, lambda t: _window(t, lo, hi))
-    paths.append(_save(fig, out / f"{prefix}fig7_cartesian_errors_zoom.png"))
+    fig, axes = _figure(3, f"Cartesian tracking errors{scen}, {zlabel} (cf. Fig. {f_zoom})")
+    _plot_errors(runs, axes, lambda t: _window(t, lo, hi), (lo, hi))
+    paths.append(_save(fig, out / f"{prefix}fig{f_zoom}_cartesian_errors_zoom.png"))
 
     if all("theta_hat" in r.dtype.names for r in runs.values()):
-        fig, axes = _figure(2, f"Estimated parameters{scen} (cf. Fig. 8)")
-        for (name, r), color in zip(runs.items(), _COLORS):
-            axes[0].plot(*_envelope(r["time"], r["theta_hat"][:, 0]), color=color, lw=1.0, label=f"{name} estimate")
-            axes[1].plot(*_envelope(r["time"], r["theta_hat"][:, 1]), color=color, lw=1.0, label=f"{name} estimate")
-        lumped = meta.get("theta_lumped")
-        if lumped is not None:
-            for ax, v, lab in zip(axes, lumped, ("m_tp", "I_tp")):
-                ax.axhline(float(v), color="k", ls="--", lw=1.0, label=f"lumped {lab} = {float(v):.5g}")
-        axes[0].set_ylabel("m_tp [kg]")
-        axes[1].set_ylabel("I_tp [kg m^2]")
-        for ax in axes:
-            ax.grid(True, alpha=0.3)
-            ax.legend(loc="lower right")
-        axes[-1].set_xlabel("time [s]")
-        paths.append(_save(fig, out / f"{prefix}fig8_estimated_parameters.png"))
+        fig = parameters_figure(runs, meta, f_par, scen)
+        paths.append(_save(fig, out / f"{prefix}fig{f_par}_estimated_parameters.png"))
 
     if all("torque" in r.dtype.names for r in runs.values()):
-        fig, axes = _figure(4, f"Control inputs after projection{scen}, {zlabel} (cf. Fig. 9)", 1.8)
-        for (name, r), color in zip(runs.items(), _COLORS):
+        fig, axes = _figure(4, f"Control inputs after projection{scen}, {zlabel} (cf. Fig. {f_tq})", 1.8)
+        for name, label, style in run_styles(list(runs)):
+            r = runs[name]
             m = _window(r["time"], lo, hi)
             for j, ax in enumerate(axes):
-                ax.plot(*_envelope(r["time"][m], r["torque"][m, j]), color=color, lw=0.8, label=name)
+                ax.plot(*_envelope(r["time"][m], r["torque"][m, j]), label=label, **style)
         for j, ax in enumerate(axes):
             ax.set_ylabel(f"Gamma*_{j + 1} [N m]")
             ax.grid(True, alpha=0.3)
+            ax.set_xlim(lo, hi)
         axes[0].legend(loc="upper right")
         axes[-1].set_xlabel("time [s]")
-        paths.append(_save(fig, out / f"{prefix}fig9_torques_zoom.png"))
+        paths.append(_save(fig, out / f"{prefix}fig{f_tq}_torques_zoom.png"))
     return paths
 
 
