@@ -75,6 +75,15 @@ def points(geo: np.ndarray, q: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray
     return legs * scale, platform * scale
 
 
+def view_bounds(geo: np.ndarray) -> tuple[list[float], list[float]]:
+    """(x range, y range) in drawing coordinates that hold the whole robot: the base joints
+    and a crank's length around them, in mm."""
+    base = geo[kin.GEO_BASE : kin.GEO_BASE + 2 * kin.N_LEGS].reshape(kin.N_LEGS, 2) * np.array([1e3, -1e3])
+    reach = 1e3 * geo[kin.GEO_L1] * 1.1
+    lo, hi = base.min(axis=0) - reach, base.max(axis=0) + reach
+    return [float(lo[0]), float(hi[0])], [float(lo[1]), float(hi[1])]
+
+
 class _StripsBatch:
     """Strips (list<fixed_size_list<float32, 2>>) posing as the ``LineStrips2D:strips`` batch,
     built from numpy buffers instead of one Python array per strip."""
@@ -102,11 +111,12 @@ def log_styles(rec) -> None:
     """The static colours and widths of the mechanism's entities."""
     import rerun as rr
 
-    rr.log(LEGS, rr.LineStrips2D.from_fields(colors=list(_LEG_COLORS), radii=[2.5]), static=True, recording=rec)
-    rr.log(PLATFORM, rr.LineStrips2D.from_fields(colors=[_PLATFORM_COLOR], radii=[5.0]), static=True, recording=rec)
-    rr.log(LEGS_DESIRED, rr.LineStrips2D.from_fields(colors=[_GHOST_COLOR], radii=[2.5]), static=True, recording=rec)
-    rr.log(PLATFORM_DESIRED, rr.LineStrips2D.from_fields(colors=[_GHOST_COLOR], radii=[5.0]), static=True,
-           recording=rec)
+    # The ghost is drawn under the measured robot (lower draw order), the platform over the legs.
+    for path, colors, radius, order in ((LEGS, list(_LEG_COLORS), 2.5, 20.0), (PLATFORM, [_PLATFORM_COLOR], 5.0, 21.0),
+                                        (LEGS_DESIRED, [_GHOST_COLOR], 2.5, 10.0),
+                                        (PLATFORM_DESIRED, [_GHOST_COLOR], 5.0, 11.0)):
+        rr.log(path, rr.LineStrips2D.from_fields(colors=colors, radii=[radius], draw_order=order), static=True,
+               recording=rec)
 
 
 def send(rec, geo: np.ndarray, rows: np.ndarray, indexes) -> None:

@@ -6,7 +6,9 @@ Writes a short recording of the robot moving (or takes ``--rrd``) with a bluepri
 only the mechanism view, serves it with ``rerun --serve-web --bind 127.0.0.1`` (the web
 viewer and its gRPC server on free loopback ports, usage analytics off), opens it in headless
 Chromium through selenium with software rendering (SwiftShader: no GPU needed), saves a
-screenshot, and checks that the legs' colours and the ghost's grey are on it.
+screenshot, and checks that the legs' colours are on it. Chromium is started with its
+background services off, every host name but loopback unresolvable and a dead proxy for
+anything else, so nothing leaves the machine.
 
 Needs Debian's ``chromium`` and ``chromium-driver`` and selenium (``pip install selenium``);
 none of them is a dependency of the project. Exit status: 0 the mechanism is on the screenshot,
@@ -31,8 +33,8 @@ import numpy as np
 from user_errors import UserError
 
 LOOPBACK = "127.0.0.1"
-#: Colours the check looks for (tools.mechanism): legs 2 and 3, and the ghost's grey blended
-#: over the dark background is not checked exactly, only the legs are.
+#: Colours the check looks for (tools.mechanism): legs 2 and 3, which no other entity of the
+#: check's blueprint uses.
 _LEG_RGB = ((255, 127, 14), (44, 160, 44))
 
 
@@ -62,6 +64,7 @@ def write_demo_recording(path: Path, n: int = 2000) -> Path:
     from dualv import kinematics as kin
     from dualv.description import load_description
     from rt_controller.telemetry.record import empty_records
+    from tools import mechanism
     from tools.recording import RecordingWriter, open_recording
 
     desc = load_description()
@@ -78,7 +81,9 @@ def write_demo_recording(path: Path, n: int = 2000) -> Path:
     meta = {"controller": "edcal", "scenario": "nominal", "description": desc.name, "theta_lumped": [2.111, 0.016865]}
     rec = open_recording(meta, path=path)
     try:
-        rec.send_blueprint(rrb.Blueprint(rrb.Spatial2DView(origin="mechanism", name="Robot"), collapse_panels=True))
+        x, y = mechanism.view_bounds(geo)
+        view = rrb.Spatial2DView(origin="mechanism", name="Robot", visual_bounds=rrb.VisualBounds2D(x_range=x, y_range=y))
+        rec.send_blueprint(rrb.Blueprint(view, collapse_panels=True))
         w = RecordingWriter(rec, meta=meta)
         w.write(r)
         rec.flush()
@@ -122,7 +127,12 @@ def screenshot(rrd: Path, out: Path, timeout_s: float = 60.0) -> dict:
         opts.binary_location = browser
         for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
                   "--enable-unsafe-swiftshader", "--window-size=1280,800", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync"):
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--no-pings", "--disable-domain-reliability", "--disable-client-side-phishing-detection",
+                  # Nothing leaves the machine: every host but loopback resolves to nothing, and
+                  # anything not on loopback would go to a proxy that does not exist.
+                  "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
+                  "--proxy-server=http://127.0.0.1:9", "--proxy-bypass-list=127.0.0.1"):
             opts.add_argument(a)
         chrome = webdriver.Chrome(service=Service(driver), options=opts)
         source = urllib.parse.quote(f"rerun+http://{LOOPBACK}:{grpc}/proxy", safe="")

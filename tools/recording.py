@@ -263,7 +263,11 @@ def open_recording(meta: Mapping | None, *, path: str | os.PathLike | None = Non
         sinks.append(rr.GrpcServerSink(bind_ip=serve[0], port=serve[1]))
     if not sinks:
         raise ValueError("open_recording needs a path, a viewer URL or a serve address")
-    rec.set_sinks(*sinks, default_blueprint=S.blueprint(show_torque_input=show_torque_input))
+    from tools import mechanism  # deferred: it loads the robot model
+
+    geo = mechanism.geometry_from_meta(meta)
+    bounds = mechanism.view_bounds(geo) if geo is not None else None
+    rec.set_sinks(*sinks, default_blueprint=S.blueprint(show_torque_input=show_torque_input, mechanism_bounds=bounds))
     name = " ".join(str(meta[k]) for k in ("controller", "scenario") if meta.get(k))
     if name:
         rec.send_recording_name(name)

@@ -138,8 +138,9 @@ def series_style(path: str, names: tuple[str, ...]):
     return rr.SeriesLines(names=list(names), colors=colors)
 
 
-def blueprint(*, show_torque_input: bool = True):
-    """Views laid out like the paper's figures (Figs. 6-9) plus gains, timing and joints."""
+def blueprint(*, show_torque_input: bool = True, mechanism_bounds: tuple[list[float], list[float]] | None = None):
+    """Views laid out like the paper's figures (Figs. 6-9) plus gains, timing and joints.
+    ``mechanism_bounds``: (x range, y range) of the robot view (mm), else fitted to the data."""
     import rerun.blueprint as rrb  # deferred: see the module docstring
 
     def ts(origin: str, name: str, contents: str = "$origin/**"):
@@ -153,7 +154,9 @@ def blueprint(*, show_torque_input: bool = True):
     tq = lambda: ts("torque/projected", "Torques after projection Gamma* [N m] (Fig. 9)")  # noqa: E731
     timing = lambda: ts("timing", "Loop timing: period, compute, latency [us]")  # noqa: E731
     # The robot at the time cursor: measured legs and platform, the desired ones as a ghost.
-    robot = lambda: rrb.Spatial2DView(origin="mechanism", name="Robot [mm]: measured, desired as ghost")  # noqa: E731
+    bounds = None if mechanism_bounds is None else rrb.VisualBounds2D(x_range=mechanism_bounds[0], y_range=mechanism_bounds[1])
+    robot = lambda: rrb.Spatial2DView(origin="mechanism", name="Robot [mm]: measured, desired as ghost",  # noqa: E731
+                                      visual_bounds=bounds)
     torques = [tq()]
     if show_torque_input:
         torques.append(ts("torque/input", "Torques before projection Gamma_input [N m]"))
