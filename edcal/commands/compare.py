@@ -34,7 +34,7 @@ def register(sub) -> None:
     p.add_argument("--duration", type=positive_float, default=DEFAULT_DURATION_S, metavar="S", help="seconds (default: 20)")
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="control rate (default: 10 kHz)")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-' for stdout)")
-    p.add_argument("--plots", metavar="DIR", help="write PNG figures like the paper's Figs. 6-9 and a markdown table into DIR")
+    p.add_argument("--plots", metavar="DIR", help="write PNG figures like the paper's Figs. 6-9 (nominal) or 10-13 (payload) and a markdown table into DIR")
     add_robot_argument(p)
     add_controller_config_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")

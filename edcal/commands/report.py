@@ -2,8 +2,9 @@
 
 Reads each ``--rrd`` (written by ``edcal record``, ``edcal view --rrd`` or ``edcal simulate``),
 names each run by its controller (from the run header), groups runs by scenario, and writes
-into ``--out``: PNG figures like the paper's Figs. 6-9 (Cartesian errors, the same zoomed on
-11-14 s, estimated m_tp and I_tp with their lumped values, torques zoomed on 11-14 s), a
+into ``--out``: PNG figures like the paper's Figs. 6-9, or 10-13 for the payload (Cartesian
+errors, the same zoomed on 11-14 s, estimated m_tp and I_tp with their lumped values, torques
+zoomed on 11-14 s), a
 markdown table like Tables 3/4 (RMSE_xy [m], RMSE_alpha [deg], change relative to DCAL) in
 ``report.md``, and the numbers in ``report.json``.
 
@@ -24,7 +25,7 @@ from tools.report import ZOOM_S, markdown_table, write_report
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "report",
-        help="PNG figures and RMSE tables (paper Figs. 6-9, Tables 3/4) from .rrd recordings",
+        help="PNG figures and RMSE tables (paper Figs. 6-9 nominal, 10-13 payload, Tables 3/4) from .rrd recordings",
         description=__doc__.split("\n\n", 1)[1].replace("``", "`") if __doc__ else None,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
