@@ -144,6 +144,7 @@ def test_a_file_wins_over_the_defaults_and_options_win_over_the_file(tmp_path):
     ("{ mode: 'satellite' }", "mode 'satellite'"),
     ("[1, 2]", "is an object"),
     ("{ connect: { endpoints: ['127.0.0.1:7447'] } }", "not a Zenoh endpoint"),
+    ("{ mode: 'client' }", "needs the endpoint of a router"),
 ])
 def test_a_bad_zenoh_config_file_is_one_line_and_status_2(tmp_path, capsys, text, message):
     f = tmp_path / "bad.json5"

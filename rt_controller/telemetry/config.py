@@ -207,6 +207,16 @@ def make_zenoh_config(
     return zenoh.Config.from_json5(json.dumps(tree))
 
 
+def check_client_reaches_something(tree: Mapping, where: str) -> None:
+    """A client session listens nowhere: without an endpoint to connect to (and multicast
+    scouting off) it could reach nothing. ``ConfigError`` then, before any process starts."""
+    connect = (tree.get("connect") or {}).get("endpoints")
+    scouting = bool(((tree.get("scouting") or {}).get("multicast") or {}).get("enabled", False))
+    if tree.get("mode") == "client" and not connect and not scouting:
+        raise ConfigError(f"{where}: a Zenoh client needs the endpoint of a router (or peer) to connect to; "
+                          f"add connect: {{ endpoints: [\"tcp/127.0.0.1:7447\"] }} or pass it as an option")
+
+
 def warn_if_not_local(tree: Mapping, where: str) -> None:
     """Log a warning for each setting of a configuration that reaches beyond this machine."""
     listen = (tree.get("listen") or {}).get("endpoints")
@@ -282,7 +292,9 @@ class TelemetryConfig:
         if any((not isinstance(c, int)) or c < 0 for c in self.publisher_cpus):
             raise ConfigError(f"{where} publisher_cpus = {list(self.publisher_cpus)}: use CPU numbers >= 0")
         if file_tree is not None:
-            warn_if_not_local(self.zenoh_tree(file_tree), self.zenoh_config)
+            tree = self.zenoh_tree(file_tree)
+            check_client_reaches_something(tree, self.zenoh_config)
+            warn_if_not_local(tree, self.zenoh_config)
         else:
             for ep in self.listen if self.zenoh_mode != "client" else ():
                 if not endpoint_is_local(ep):
@@ -363,7 +375,9 @@ class BridgeEndpoints:
             raise ConfigError(f"--zenoh-mode {self.mode!r}: use one of {', '.join(ZENOH_MODES)}")
         file_tree = load_zenoh_config_file(self.zenoh_config) if self.zenoh_config else None
         if file_tree is not None:
-            warn_if_not_local(self.zenoh_tree(file_tree), self.zenoh_config)
+            tree = self.zenoh_tree(file_tree)
+            check_client_reaches_something(tree, self.zenoh_config)
+            warn_if_not_local(tree, self.zenoh_config)
             return
         if not self.connect and not self.listen:
             raise ConfigError(f"no endpoint to reach the controller: pass --endpoint (default {DEFAULT_ENDPOINT})")
