@@ -32,7 +32,7 @@ class LossAccounting:
     cycles_missing: int = 0  # cycles published but never received
     cycles_skipped: int = 0  # cycles the controller did not run (overrun policy "skip"): no row, no loss
     out_of_order: int = 0  # batches older than one already received (ignored)
-    ring_dropped: int = 0  # rows the controller's ring dropped (from the batch headers)
+    ring_dropped: int = 0  # rows the controller's ring dropped (from each batch's header or metadata)
     malformed: int = 0  # samples that were not valid batches
     other_run: int = 0  # batches of another run id (ignored)
     expected_last_batch_seq: int | None = None  # from the final run header

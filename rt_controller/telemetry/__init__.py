@@ -4,7 +4,10 @@
 - :mod:`~rt_controller.telemetry.publisher`: what the loop writes to (``TelemetryPublisher``,
   ``ArraySink``, ``NullSink``; all :class:`TelemetrySink`).
 - :mod:`~rt_controller.telemetry.config`: the ``[telemetry]`` TOML table, Zenoh session config.
-- :mod:`~rt_controller.telemetry.wire`: key expressions, batch header, run header.
+- :mod:`~rt_controller.telemetry.wire`: key expressions, run header, schema hash, the version 1
+  batch header.
+- :mod:`~rt_controller.telemetry.arrow_wire`: the batches as Arrow IPC streams (version 2; the
+  publisher process and readers only: it imports pyarrow).
 - :mod:`~rt_controller.telemetry.ring`: the shared-memory ring between loop and publisher process.
 - :mod:`~rt_controller.telemetry.metrics`: RMSE criteria of the paper (eq. 53, 54).
 

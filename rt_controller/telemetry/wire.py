@@ -6,13 +6,15 @@ process, the Rerun bridge and any third-party tool agree byte for byte
 
 Key expressions, for a robot named ``<robot>``:
 
-- ``edcal/<robot>/telemetry``: one sample per batch, binary (below).
+- ``edcal/<robot>/telemetry``: one sample per batch. Since wire version 2 an Apache Arrow IPC
+  stream (:mod:`rt_controller.telemetry.arrow_wire`, which imports pyarrow and so is kept out of
+  this module, loaded by the controller's process); version 1, below, is still read.
 - ``edcal/<robot>/meta``: the run header, UTF-8 JSON, published when the run starts, every
   ``meta_interval_s`` while it runs and once more with ``"state": "ended"`` when it ends. The same
   key is a queryable: ``session.get("edcal/<robot>/meta")`` answers with the current header, so
   a bridge that attaches late does not wait for the next periodic one.
 
-A batch sample is a fixed header followed by ``count`` rows of the packed record dtype
+A version 1 batch sample is a fixed header followed by ``count`` rows of the packed record dtype
 (:data:`rt_controller.telemetry.record.CYCLE_DTYPE`, little-endian, no padding), in cycle order:
 
 ====== ====== ============== ===========================================================
