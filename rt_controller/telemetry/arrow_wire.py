@@ -125,6 +125,22 @@ def dtype_from_arrow(schema: pa.Schema) -> np.dtype:
     return np.dtype(out)
 
 
+_LAYOUTS: dict[tuple, tuple[np.dtype, int]] = {}
+
+
+def _layout(schema: pa.Schema) -> tuple[np.dtype, int]:
+    """(row dtype, its schema hash) of a batch's columns; cached, since every batch of a run
+    has the same columns and building the dtype costs more than decoding the rows."""
+    key = tuple((f.name, str(f.type), (f.metadata or {}).get(b"shape")) for f in schema)
+    hit = _LAYOUTS.get(key)
+    if hit is None:
+        dtype = dtype_from_arrow(schema)
+        hit = (dtype, schema_hash(dtype))
+        if len(_LAYOUTS) < 64:
+            _LAYOUTS[key] = hit
+    return hit
+
+
 def decode_batch(payload) -> tuple[BatchHeader, np.ndarray]:
     """The header fields and the rows (a structured array) of one Arrow batch sample;
     ``WireFormatError`` if it is not one."""
@@ -145,13 +161,13 @@ def decode_batch(payload) -> tuple[BatchHeader, np.ndarray]:
     if len(batches) != 1:
         raise WireFormatError(f"a telemetry sample holds one record batch, this one {len(batches)}")
     try:
-        dtype = dtype_from_arrow(schema)
+        dtype, columns_hash = _layout(schema)
         shash = int(meta["edcal.schema_hash"], 16)
         run_id, seq = int(meta["edcal.run_id"]), int(meta["edcal.batch_seq"])
         first, dropped = int(meta["edcal.first_cycle"]), int(meta["edcal.ring_dropped"])
     except (KeyError, ValueError, TypeError) as exc:
         raise WireFormatError(f"batch metadata unreadable: {exc}") from None
-    if schema_hash(dtype) != shash:
+    if columns_hash != shash:
         raise WireFormatError("the batch's columns do not match its edcal.schema_hash")
     batch = batches[0]
     n = batch.num_rows
