@@ -155,3 +155,14 @@ def test_a_bad_zenoh_config_file_is_one_line_and_status_2(tmp_path, capsys, text
     assert main(["record", "--rrd", str(tmp_path / "x.rrd"), "--zenoh-config", str(tmp_path / "none.json5"),
                  "--duration", "1"]) == 2
     assert "No such file" in capsys.readouterr().err
+
+
+def test_demo_gives_the_zenoh_options_to_both_children(tmp_path, capsys):
+    from edcal.commands.demo import _zenoh_argv
+
+    f = tmp_path / "client.json5"
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:17447"] } }')
+    assert _zenoh_argv(argparse.Namespace(zenoh_config=str(f), zenoh_mode=None)) == ["--zenoh-config", str(f)]
+    assert _zenoh_argv(argparse.Namespace(zenoh_config=None, zenoh_mode=None)) == []  # the demo's own loopback port
+    assert main(["demo", "--zenoh-mode", "client", "--duration", "1"]) == 2
+    assert "--zenoh-config" in capsys.readouterr().err
