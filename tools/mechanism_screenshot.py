@@ -10,7 +10,7 @@ screenshot, and checks that the legs' colours are on it. Chromium is started wit
 background services off, every host name but loopback unresolvable and a dead proxy for
 anything else, so nothing leaves the machine.
 
-Needs Debian's ``chromium`` and ``chromium-driver`` and selenium (``pip install selenium``);
+Needs Debian's ``chromium`` and ``chromium-driver`` and selenium (``pip install -e '.[screenshot]'``);
 none of them is a dependency of the project. Exit status: 0 the mechanism is on the screenshot,
 1 it is not (the screenshot is kept to look at), 2 a tool is missing or bad input.
 """
