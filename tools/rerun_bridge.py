@@ -23,9 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from rt_controller.telemetry.config import BridgeEndpoints, make_zenoh_config
+from rt_controller.telemetry.config import BridgeEndpoints
 from rt_controller.telemetry.record import CYCLE_DTYPE
 from rt_controller.telemetry.wire import (
+    MAGIC,
     BatchHeader,
     WireFormatError,
     decode_header,
@@ -181,22 +182,12 @@ class TelemetryBridge:
 
     # -- the data path -----------------------------------------------------------------
     def _handle_payload(self, payload: bytes, now: float) -> None:
-        try:
-            header = decode_header(payload)
-        except WireFormatError as exc:
-            self.loss.malformed += 1
-            self._warn_once("malformed", f"ignored a sample that is not a telemetry batch: {exc}")
+        if bytes(payload[:4]) != MAGIC:
+            self._handle_arrow(payload, now)
             return
-        if self._run_id is None:
-            self._run_id = header.run_id
-            if self.meta is not None and int(self.meta.get("run_id", -1)) != header.run_id:
-                self.meta = None  # a header of an earlier run; wait for this run's
-                self.loss.expected_last_batch_seq = None
-            self._take_meta()
-        elif header.run_id != self._run_id:
-            self.loss.other_run += 1
-            self._warn_once("other_run", "batches of another run arrived (controller restarted?); "
-                                         "they are not recorded, start a new recording for that run")
+        # Wire version 1 (the EDTL header and packed rows), still read for older publishers.
+        header = self._decoded(decode_header, payload)
+        if header is None or not self._accept_run(header):
             return
         if self._dtype is None:
             dt = self._dtype_for(header)
@@ -216,6 +207,50 @@ class TelemetryBridge:
             self.loss.malformed += 1
             self._warn_once("malformed", f"ignored a batch: {exc}")
             return
+        self._accept_rows(header, rows, now)
+
+    def _handle_arrow(self, payload: bytes, now: float) -> None:
+        """Wire version 2: an Arrow IPC stream per batch (rt_controller.telemetry.arrow_wire)."""
+        # Imported on the first batch: `edcal --help` loads this module and needs no pyarrow.
+        from rt_controller.telemetry.arrow_wire import decode_batch
+
+        decoded = self._decoded(decode_batch, payload)
+        if decoded is None or not self._accept_run(decoded[0]):
+            return
+        header, rows = decoded
+        if self._dtype is None:
+            self._dtype = rows.dtype
+        elif rows.dtype != self._dtype:
+            self.loss.malformed += 1
+            self._warn_once("schema", "a batch's columns differ from the run's first batch; ignored")
+            return
+        self._accept_rows(header, rows, now)
+
+    def _decoded(self, decode, payload):
+        """``decode(payload)``, or None with the sample counted as malformed."""
+        try:
+            return decode(payload)
+        except WireFormatError as exc:
+            self.loss.malformed += 1
+            self._warn_once("malformed", f"ignored a sample that is not a telemetry batch: {exc}")
+            return None
+
+    def _accept_run(self, header: BatchHeader) -> bool:
+        """Whether a batch belongs to the run this bridge records (the first one it saw)."""
+        if self._run_id is None:
+            self._run_id = header.run_id
+            if self.meta is not None and int(self.meta.get("run_id", -1)) != header.run_id:
+                self.meta = None  # a header of an earlier run; wait for this run's
+                self.loss.expected_last_batch_seq = None
+            self._take_meta()
+        elif header.run_id != self._run_id:
+            self.loss.other_run += 1
+            self._warn_once("other_run", "batches of another run arrived (controller restarted?); "
+                                         "they are not recorded, start a new recording for that run")
+            return False
+        return True
+
+    def _accept_rows(self, header: BatchHeader, rows: np.ndarray, now: float) -> None:
         if not self.loss.observe(header, rows["cycle"]):
             return
         self._pending.append(rows)
@@ -273,11 +308,12 @@ class TelemetryBridge:
 
         start = time.monotonic()
         try:
-            session = zenoh.open(make_zenoh_config(listen=self.endpoints.listen, connect=self.endpoints.connect))
+            session = zenoh.open(self.endpoints.zenoh())
         except Exception as exc:
             raise UserError(
                 f"cannot open a Zenoh session (connect {list(self.endpoints.connect)}, listen "
-                f"{list(self.endpoints.listen)}): {exc}; check the endpoints (--endpoint/--listen)"
+                f"{list(self.endpoints.listen)}{', config ' + self.endpoints.zenoh_config if self.endpoints.zenoh_config else ''}): "
+                f"{exc}; check the endpoints (--endpoint/--listen) and --zenoh-config"
             ) from None
         reason = "stopped"
         try:
