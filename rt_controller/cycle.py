@@ -160,6 +160,9 @@ class CycleStep:
         self._metrics = ctrl.metrics if phase.metrics is None else phase.metrics
         self._scale_of = phase.torque_scale
         self._diverged_rad = self.limits.diverged_joint_error_rad
+        # bound per phase: the cycle's hot path makes no attribute look-ups for them
+        self._read, self._write = self.hw.read, self.hw.write
+        self._update, self._post = ctrl.update, ctrl.post
 
     def run(self, k: int, ri: int, t_sync: int) -> Stop | None:
         """Cycle ``k`` of the bound phase, its telemetry in row ``ri``, started at ``t_sync``
@@ -167,11 +170,12 @@ class CycleStep:
         ctrl = self._ctrl
         holding = False
         try:
-            q, q_dot = self.hw.read()
+            q, q_dot = self._read()
             if self._consecutive_missing:
                 ctrl.hold_adaptation(False)
                 self._consecutive_missing = 0
-            self._q_last, self._q_dot_last = q, q_dot
+            self._q_last = q
+            self._q_dot_last = q_dot
             self._t_last_ns = t_sync
         except FeedbackMissing:
             counters = self.counters
@@ -196,7 +200,7 @@ class CycleStep:
         if timed:
             self.t_feedback = self.clock_ns()
         torque = self._torque
-        status = ctrl.update(k, q, q_dot, ri)
+        status = self._update(k, q, q_dot, ri)
         scale_of = self._scale_of
         if scale_of is not None:
             scale_torque(torque, scale_of(k))
@@ -211,14 +215,14 @@ class CycleStep:
         if timed:
             self.t_computed = self.clock_ns()
         try:
-            self.hw.write(torque)
+            self._write(torque)
         except HardwareError as exc:
             return Stop(StopCondition.HARDWARE_ERROR, str(exc), exc)
         self._sent = torque
         if timed:
             self.t_commanded = self.clock_ns()
         metrics = self._metrics
-        ctrl.post(ri, metrics)
+        self._post(ri, metrics)
         if status == laws.STEP_OK:
             pass
         elif status == laws.STEP_BAD_FEEDBACK:

@@ -131,21 +131,14 @@ class ThrottledWarning:
 
 
 class LockStepPacing:
-    """No deadlines: a cycle starts when the one before it is done."""
+    """No deadlines: a cycle starts when the one before it is done. There is nothing to wait
+    for and nothing to account against: the loop keeps the cycle count as the run's time (one
+    period per SYNC, as the robot's time moves in lock-step)."""
 
     realtime = False
     behind = 0  # never behind: there is no schedule
 
-    def __init__(self, clock_ns: Callable[[], int]):
-        self.clock_ns = clock_ns
-
     def start(self, now_ns: int, due: int) -> None:
-        pass
-
-    def wait(self, due: int) -> int:
-        return self.clock_ns()
-
-    def finish(self, due_next: int, t_sync: int, end: int) -> None:
         pass
 
 
@@ -240,8 +233,7 @@ class ControlLoop:
         self.clock_ns = clock_ns
         self.limits = limits or SafetyLimits()
         throttled = ThrottledWarning(warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr)))
-        self.pacing = (RealTimePacing(self.period_ns, policy, clock_ns, self.stats, throttled) if realtime
-                       else LockStepPacing(clock_ns))
+        self.pacing = RealTimePacing(self.period_ns, policy, clock_ns, self.stats, throttled) if realtime else LockStepPacing()
         self.step = CycleStep(hw, self.limits, clock_ns, self.stats, timed=realtime)
         self.stop_request: str | None = None
         self.due = 0  # deadlines so far, over every call of run()
@@ -264,20 +256,22 @@ class ControlLoop:
         result = LoopResult()
         pacing, step, stats, clock = self.pacing, self.step, self.stats, self.clock_ns
         timed = pacing.realtime
-        wait, run_step, on_cycle = pacing.wait, step.run, self.on_cycle
+        wait = pacing.wait if timed else None
+        run_step, on_cycle = step.run, self.on_cycle
         dt = 1.0 / self.rate_hz
+        period_ns = self.period_ns
         t_start = clock()
         due = self.due
         pacing.start(t_start, due)
-        name, done = "", 0
+        name, done, last_ri = "", 0, self.last_row
         try:
             for phase in phases:
                 step.bind(phase)
                 n_rec = phase.controller.records.shape[0]
                 stamp = RecordStamp(phase.controller.records)
                 cycle_col, time_col = stamp.cycle, stamp.time
-                name, done, k = phase.name, 0, 0
-                while k < phase.n_cycles:
+                name, done, k, n = phase.name, 0, 0, phase.n_cycles
+                while k < n:
                     if self.stop_request is not None:
                         result.stop = Stop(StopCondition.REQUESTED, self.stop_request, cycle_ran=False)
                         return result
@@ -288,10 +282,12 @@ class ControlLoop:
                             due += behind
                             k += behind
                             stats.missed_deadlines += behind
-                            if k >= phase.n_cycles:
+                            if k >= n:
                                 break
                     else:
-                        t_sync = clock()  # lock-step: nothing to wait for
+                        # lock-step: the robot's time is the cycle count (one period per SYNC),
+                        # and so is the time a prediction over missing feedback spans
+                        t_sync = due * period_ns
                     ri = due % n_rec
                     stop = run_step(k, ri, t_sync)
                     if stop is not None and not stop.cycle_ran:
@@ -310,7 +306,7 @@ class ControlLoop:
                         stamp.period_us[ri] = per / 1e3
                         stamp.compute_us[ri] = compute / 1e3
                         stamp.latency_us[ri] = latency / 1e3
-                    self.last_row = ri
+                    last_ri = ri
                     if on_cycle is not None:
                         on_cycle(due, ri)
                     due += 1
@@ -331,6 +327,7 @@ class ControlLoop:
                 result.phase_cycles[name] = result.phase_cycles.get(name, 0) + done
                 result.cycles += done
             self.due = due
+            self.last_row = last_ri
             stats.cycles_due = due
             result.wall_s = (clock() - t_start) / 1e9
         return result

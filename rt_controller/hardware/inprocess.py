@@ -20,6 +20,7 @@ class SyncedPlant(Protocol):
     """What this hardware needs of a plant."""
 
     ok: bool  # False once a SYNC found the mechanism outside its reachable workspace
+    feedback: object  # position_counts, velocity_counts_per_s: arrays every sync refills
 
     def sync(self, torque_unm: np.ndarray, enabled: np.ndarray):
         """One SYNC: apply the commands received since the last one, advance one period,
@@ -40,6 +41,10 @@ class InProcessHardware(HardwareInterface):
         self.enabled = np.ones(4, dtype=np.bool_)
         self.q = np.zeros(4)
         self.q_dot = np.zeros(4)
+        # bound once: the SYNC refills the same feedback arrays every cycle
+        self._sync = plant.sync
+        self._position_counts = plant.feedback.position_counts
+        self._velocity_counts = plant.feedback.velocity_counts_per_s
 
     def deactivate(self) -> None:
         self.pending_unm[:] = 0
@@ -49,10 +54,10 @@ class InProcessHardware(HardwareInterface):
         self.scaling.warm_up()
 
     def read(self):
-        fb = self.plant.sync(self.pending_unm, self.enabled)
+        self._sync(self.pending_unm, self.enabled)
         if not self.plant.ok:
             raise HardwareError("the robot left its reachable workspace (the plant stopped integrating)")
-        self.scaling.to_joint(fb.position_counts, fb.velocity_counts_per_s, self.q, self.q_dot)
+        self.scaling.to_joint(self._position_counts, self._velocity_counts, self.q, self.q_dot)
         return self.q, self.q_dot
 
     def held(self):
