@@ -19,9 +19,10 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from edcal.commands._common import add_controller_config_argument, json_output_path, positive_float
+from edcal.commands._common import add_controller_config_argument, add_plant_profile_argument, json_output_path, positive_float
 from edcal.runs import write_json
 from edcal.simulation import simulate
+from plant_emulator.profile import load_profile as load_plant_profile
 from rt_controller.config import CONTROLLERS
 
 
@@ -35,6 +36,7 @@ def register(sub) -> None:
                    help="configuration key and values to sweep (repeatable); adaptation.gain takes diagonals as K1:K2, "
                         "e.g. adaptation.gain=1:0.02,10:0.2")
     add_controller_config_argument(p)
+    add_plant_profile_argument(p)
     p.add_argument("--json", metavar="PATH", type=json_output_path, help="write the rows as JSON ('-' for stdout)")
     p.set_defaults(func=run)
 
@@ -66,11 +68,13 @@ def run(args: argparse.Namespace) -> int:
     out = Console(highlight=False, markup=False, width=max(120, Console().width))
     quiet = args.json == "-"
     combos = list(itertools.product(*[v for _, v in args.sets])) or [()]
+    profile = load_plant_profile(args.plant_profile)  # checked once, before the first run
     for n, combo in enumerate(combos, 1):
         overrides = dict(zip(keys, combo))
         if not quiet:
             out.print(f"[{n}/{len(combos)}] {args.controller} {overrides}", style="dim")
-        res, prepared = simulate(args.controller, args.scenario, args.duration, controller_config=args.controller_config, overrides=overrides)
+        res, prepared = simulate(args.controller, args.scenario, args.duration, controller_config=args.controller_config, overrides=overrides,
+                                 plant_profile=profile)
         rec = prepared.records
         k5 = min(len(rec) - 1, int(5.0 * prepared.config.rate_hz))
         rows.append({
@@ -83,12 +87,13 @@ def run(args: argparse.Namespace) -> int:
             "torque_chatter_nm": float(np.sqrt(np.mean(np.diff(rec["torque"], axis=0) ** 2))),
             "max_abs_joint_error_rad": res["max_abs_joint_error_rad"],
             "stable": res["stable"],
+            "plant_profile": res["plant_profile"],
         })  # fmt: skip
     if args.json:
         write_json(args.json, rows)
     if quiet:
         return 0
-    t = Table(title=f"{args.controller}, {args.scenario}, {args.duration:g} s", show_edge=False)
+    t = Table(title=f"{args.controller}, {args.scenario}, {args.duration:g} s, plant profile {profile.name}", show_edge=False)
     for col in [*keys, "RMSE_xy [m]", "RMSE_a [deg]", "theta@5s", "theta end", "tau RMS", "chatter", "stable"]:
         t.add_column(col, justify="right")
     for r in rows:
