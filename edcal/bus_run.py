@@ -201,6 +201,7 @@ def run_over_bus(
         "phases": report.phases,
         "approach_s": report.approach_s,
         "idle_feedback_missing": report.idle_feedback_missing,
+        "startup_feedback_retries": report.startup_feedback_retries,
         "errors": report.errors,
         "drives_disabled": report.deactivated,
         "sync_watchdog_periods": connection.watchdog_periods(run.config.rate_hz),

@@ -41,8 +41,14 @@ from dualv import kinematics as kin
 from dualv.trajectory import build_trajectory, point_to_point
 from rt_controller.controller import Controller, CycleController, ZeroCommand
 from rt_controller.cycle import Phase, SafetyLimits
-from rt_controller.hardware.base import HardwareError, HardwareInterface
+from rt_controller.hardware.base import FeedbackMissing, HardwareError, HardwareInterface
 from rt_controller.loop import ControlLoop, LoopResult, warm_up_loop_kernels
+
+#: Reads before the cyclic deadline whose feedback may be lost in a row (the same number as the
+#: CiA 402 driver's enable sequence, ``drivers.cia402.master.STARTUP_FEEDBACK_RETRIES``; the life
+#: cycle knows only the hardware interface): one lost frame costs a retry; four in a row is a bus
+#: that does not carry feedback.
+STARTUP_FEEDBACK_RETRIES = 3
 
 
 @dataclass
@@ -76,6 +82,7 @@ class LifecycleReport:
     track_wall_s: float = 0.0
     loop_wall_s: float = 0.0  # every cycle the loop ran after enabling (approach, track, ramp)
     idle_feedback_missing: int = 0
+    startup_feedback_retries: int = 0  # reads before the cyclic deadline retried after a lost feedback
 
     def add(self, result: LoopResult) -> None:
         """Count a loop result's cycles and time, and keep its error."""
@@ -136,6 +143,18 @@ class RunLifecycle:
         return max(0.7 / self.rate_hz, 70e-6)
 
     # -- the stages both kinds of run share -------------------------------------------------
+    def _slow_read(self):
+        """A read before the cyclic deadline: a feedback lost on the bus is retried up to
+        :data:`STARTUP_FEEDBACK_RETRIES` times (as the drivers' enable sequence does) instead of
+        ending the run before it started; the cyclic path keeps the cycle step's policy."""
+        for attempt in range(STARTUP_FEEDBACK_RETRIES + 1):
+            try:
+                return self.hw.read()
+            except FeedbackMissing:
+                if attempt == STARTUP_FEEDBACK_RETRIES:
+                    raise
+                self.report.startup_feedback_retries += 1
+
     def _configure(self) -> bool:
         """Configure the hardware; False when a stop was requested meanwhile."""
         t = time.perf_counter()
@@ -209,7 +228,7 @@ class RunLifecycle:
         rep = self.report
         hw = self.hw
         ctrl = self.controller
-        q, _ = hw.read()  # one cycle with the drives disabled: where does the robot stand?
+        q, _ = self._slow_read()  # one cycle with the drives disabled: where does the robot stand?
         approach = self._plan_approach(q.copy())
         self._warm_up(ctrl, *([approach] if approach is not None else []))
         if o.realtime and o.idle_warmup_s > 0:
@@ -251,7 +270,7 @@ class RunLifecycle:
         monitor = self.controller
         self._warm_up(monitor)
         # a first sample with the slow deadline: the loop starts from a complete feedback
-        q, _ = self.hw.read()
+        q, _ = self._slow_read()
         monitor.start_from(q)
         self.hw.enter_cyclic(self._cyclic_deadline_s)
         result = self.loop.run([Phase("monitor", monitor, n_cycles)])

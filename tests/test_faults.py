@@ -18,7 +18,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers.cia402 import DriveFault, FeedbackTimeout, HeartbeatLost
+from drivers.cia402 import DriveFault, FeedbackIntegrityError, FeedbackTimeout, HeartbeatLost
 from drivers.cia402.master import Cia402Master
 from drivers.cia402.statemachine import State, decode_state
 from plant_emulator.drive.bench_plant import BenchPlant
@@ -193,11 +193,14 @@ def test_garbage_bytes_arrive_as_feedback(make_rig):
     m = rig.bring_up()
     rig.cycles_until_sync(39)
     assert m.position_counts[0] == 0  # the bench plant at rest
-    m.cycle()
+    # random bytes are a position no velocity explains: the master names them (section 7)
+    with pytest.raises(FeedbackIntegrityError, match=r"drive 1: feedback TPDO 0x281 of SYNC 40: position"):
+        m.cycle()
     garbage = (int(m.position_counts[0]), int(m.velocity_counts_per_s[0]))
     assert garbage != (0, 0) and list(m.position_counts[1:]) == [0, 0, 0]
     m.cycle()
     assert m.position_counts[0] == 0  # the next SYNC is clean
+    assert m.counters.position_jump == 1
     assert rig.emulator.report().injections[0]["fired"] == 1
 
 

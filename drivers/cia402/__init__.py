@@ -15,6 +15,7 @@ from drivers.cia402.errors import (
     ConfigurationMismatch,
     DriveError,
     DriveFault,
+    FeedbackIntegrityError,
     FeedbackTimeout,
     HeartbeatLost,
     NmtStateChanged,
@@ -23,6 +24,6 @@ from drivers.cia402.errors import (
 )
 
 __all__ = [
-    "BusError", "ConfigurationMismatch", "DriveError", "DriveFault", "FeedbackTimeout",
+    "BusError", "ConfigurationMismatch", "DriveError", "DriveFault", "FeedbackIntegrityError", "FeedbackTimeout",
     "HeartbeatLost", "NmtStateChanged", "SdoAbort", "SdoTimeout",
 ]

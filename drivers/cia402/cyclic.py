@@ -12,10 +12,39 @@ numpy arrays, ``struct`` codecs derived from the EDS and preallocated ``can.Mess
 for the RPDOs; per cycle it allocates only what the bus's ``recv_raw`` returns and the tuples
 ``struct.unpack_from`` makes. Frames that are not this cycle's feedback go to the
 :class:`~drivers.cia402.dispatch.Dispatcher`.
+
+Feedback integrity (``docs/bus-protocol.md``, section 7). The exchange is the bus's one SYNC
+producer and each drive the one producer of its feedback TPDO, so three things raise a
+:class:`~drivers.cia402.errors.FeedbackIntegrityError` naming the node, the COB-ID and what
+was seen:
+
+- a second producer: a second feedback TPDO of a node for one SYNC, after the first was
+  taken (in :meth:`collect`, or drained before the next SYNC). Feedback that can be late
+  feedback of a SYNC whose deadline passed (one frame per timed-out SYNC of that node, within
+  :data:`LATE_FEEDBACK_WINDOW_S`) is counted as stale instead, as before;
+- a SYNC received from the bus (empty, the frame the drives act on): another SYNC producer;
+- a position jump: with ``dt = n T`` (``n`` SYNCs since the node's last accepted sample, ``T``
+  the cycle period 0x1006), the position must move by the trapezoid of the two reported
+  velocities, ``|p1 - p0 - (v0 + v1) / 2 dt| <= v_max s + a_max (dt + s)^2 / 2 + 2 counts``
+  with the slack ``s = 2 T + max(0, wall - dt)``: one period at the speed limit for a velocity
+  the drive estimates or filters over a period, one for the jitter of the SYNC's arrival at
+  the drive, the wall time beyond ``dt`` between the two SYNCs for a master that was late
+  (a drive samples at the SYNC on its own clock; an emulator in lock-step moves ``T`` per
+  SYNC, which ``dt`` covers), and two counts of quantization. ``v_max`` is the drive's
+  0x6080 [rpm] (550) and ``a_max`` :data:`MAX_ACCELERATION_RAD_S2` (10000 rad/s^2, the
+  drives' rating in the robot description), in counts with 0x608F. At 10 kHz the bound is
+  about 2,400 counts (12 mrad): a forged or corrupt position beyond that is named, not
+  followed. The acceleration term is a few counts, so an acceleration beyond the rating
+  (a collision) does not trip it; a speed beyond 0x6080 faults the drive itself (0x8400).
+
+The first integrity error is raised; while the drives are then stopped, later ones are only
+counted (:class:`~drivers.cia402.dispatch.MasterCounters`), so the disable sequence still
+runs. :attr:`CyclicExchange.integrity_armed` re-arms it (``Cia402Master.enable`` does).
 """
 
 from __future__ import annotations
 
+import math
 import struct
 from typing import Callable, Iterable
 
@@ -24,10 +53,11 @@ import numpy as np
 
 from drivers import frame
 from drivers.cia402 import cob
-from drivers.cia402.dispatch import FEEDBACK, ID_SPACE, Dispatcher
-from drivers.cia402.errors import BusError, FeedbackTimeout
+from drivers.cia402.dispatch import FEEDBACK, ID_SPACE, SYNC, Dispatcher
+from drivers.cia402.errors import BusError, FeedbackIntegrityError, FeedbackTimeout
 from drivers.cia402.nmt_master import NmtMaster
-from drivers.cia402.objects import RATED_TORQUE_MNM, TARGET_TORQUE_PERMILLE
+from drivers.cia402.objects import (ENCODER_INCREMENTS, MAX_MOTOR_SPEED_RPM, MOTOR_REVOLUTIONS, RATED_TORQUE_MNM,
+                                    TARGET_TORQUE_PERMILLE)
 from drivers.cia402.od import DriveDictionary
 from drivers.cia402.setup import DriveSetup
 from drivers.cia402.watch import DriveWatch
@@ -36,6 +66,14 @@ from drivers.units import nm_to_micro_nm
 #: Raw-frame flag bits that make a frame something other than a plain data frame (FD and BRS
 #: do not: a CAN FD data frame is one).
 _NOT_PLAIN = frame.NOT_CANOPEN
+
+#: The drives' acceleration rating [rad/s^2] (``drive.max_acceleration`` of the robot
+#: description), in the position-jump bound.
+MAX_ACCELERATION_RAD_S2 = 10_000.0
+#: How long after a node's feedback deadline passed a further frame of that node can still be
+#: its late feedback (counted as stale) rather than a second producer [s]: longer than any
+#: deadline of the master, so a frame that missed one is never taken for an attack.
+LATE_FEEDBACK_WINDOW_S = 2.0
 
 
 class CyclicExchange:
@@ -64,6 +102,26 @@ class CyclicExchange:
         self.sync_count = 0
         self._deadline = 0.0
         self._all_mask = (1 << n) - 1
+        # ------------------------------------------------------------- feedback integrity
+        self.integrity_armed = True
+        self.period_s = setup.cycle_period_us * 1e-6
+        self._t_sync = 0.0  # when this SYNC was sent
+        self._taken = 0  # the nodes whose feedback of this SYNC was taken (bit i: node_ids[i])
+        # Per node: feedback deadlines passed (frames that may still come late) and when the last one did.
+        self._owed = [0] * n
+        self._owed_t = [0.0] * n
+        # Per node: the last accepted sample (position, velocity, SYNC index, time of its SYNC);
+        # SYNC index -1: none, the next sample is not checked.
+        self._ref_pos = [0] * n
+        self._ref_vel = [0] * n
+        self._ref_sync = [-1] * n
+        self._ref_t = [0.0] * n
+        self.max_speed_counts_per_s = [0.0] * n
+        self.max_accel_counts_per_s2 = [0.0] * n
+        self._bound1 = [0.0] * n
+        for i in range(n):
+            self.set_limits(i, float(od.entry(*MAX_MOTOR_SPEED_RPM).default),
+                            int(od.entry(*ENCODER_INCREMENTS).default), int(od.entry(*MOTOR_REVOLUTIONS).default))
         # The feedback slot of every identifier: the node's index for its feedback TPDO, else -1
         # (one list lookup tells feedback from anything else).
         self._slot = [dispatcher.node[c] if dispatcher.kind[c] == FEEDBACK else -1 for c in range(ID_SPACE)]
@@ -75,6 +133,7 @@ class CyclicExchange:
         self._pdo_flags = frame.PDO_FORMATS[pdo_format]
         # ------------------------------------------------------------- codecs from the EDS
         self._feedback = od.pdo_codec(setup.tpdos[setup.feedback_tpdo].mapping)
+        self._feedback_tpdo = setup.feedback_tpdo
         command = setup.rpdos[setup.command_rpdo].mapping
         self._command = od.pdo_codec(command)
         # The torque object is micro N m (0x2071 of the EDCAL drive) or, on a drive without
@@ -90,6 +149,101 @@ class CyclicExchange:
                         is_extended_id=False, is_fd=fd, bitrate_switch=brs)
             for nid in self.node_ids]
         nm_to_micro_nm(0.0)  # compile/load the unit kernel now, not in the first cycle
+        dispatcher.subscribe(FEEDBACK, self._feedback_outside)
+        dispatcher.subscribe(SYNC, self._sync_received)
+
+    def set_limits(self, i: int, max_speed_rpm: float, increments: int, revolutions: int = 1,
+                   max_acceleration_rad_s2: float = MAX_ACCELERATION_RAD_S2) -> None:
+        """The limits of node ``node_ids[i]`` the position-jump bound uses: 0x6080 [rpm] and the
+        encoder resolution 0x608F (``increments`` per ``revolutions``)."""
+        per_rev = increments / (revolutions or 1)
+        self.max_speed_counts_per_s[i] = max_speed_rpm / 60.0 * per_rev
+        self.max_accel_counts_per_s2[i] = max_acceleration_rad_s2 * per_rev / (2 * math.pi)
+        # the bound of one SYNC with no wall time beyond the period (the smallest one)
+        slack = 2.0 * self.period_s
+        span = self.period_s + slack
+        self._bound1[i] = self.max_speed_counts_per_s[i] * slack + 0.5 * self.max_accel_counts_per_s2[i] * span * span + 2.0
+
+    # -------------------------------------------------------------------- feedback integrity
+    def _integrity(self, counter: str, error: FeedbackIntegrityError, raise_now: bool) -> None:
+        """Count ``error``; the first one (while armed) is raised, or latched in the watch for
+        the cycle to raise when found outside it."""
+        c = self._counters
+        setattr(c, counter, getattr(c, counter) + 1)
+        if self.integrity_armed:
+            self.integrity_armed = False
+            if raise_now:
+                raise error
+            self._watch.report(error)
+
+    def _late(self, i: int, now: float) -> bool:
+        """Can a further frame of node i be its late feedback? (consumes one missed deadline)"""
+        if self._owed[i] and now - self._owed_t[i] <= LATE_FEEDBACK_WINDOW_S:
+            self._owed[i] -= 1
+            return True
+        self._owed[i] = 0
+        return False
+
+    def _feedback_outside(self, i: int, data) -> None:
+        """A feedback TPDO between cycles (drained before the SYNC, or met while pumping)."""
+        if len(data) != self._feedback.size:
+            self._counters.wrong_length += 1
+        elif self._late(i, self.clock()) or not self._taken >> i & 1:
+            self._counters.stale_feedback += 1
+        else:
+            self._integrity("second_producer", self._second_producer(i, data, self.sync_count), False)
+
+    def _second_producer(self, i: int, data, sync: int) -> FeedbackIntegrityError:
+        node = self.node_ids[i]
+        cob_id = cob.tpdo(self._feedback_tpdo, node)
+        p, v = self._feedback.unpack_from(data)
+        return FeedbackIntegrityError(
+            "second_producer", cob_id,
+            f"drive {node}: a second feedback TPDO 0x{cob_id:03X} for SYNC {sync} (position {p} counts, "
+            f"velocity {v} counts/s) after the one taken (position {int(self.position_counts[i])}, velocity "
+            f"{int(self.velocity_counts_per_s[i])}): another producer sends node {node}'s feedback on the bus",
+            node)
+
+    def _sync_received(self, _i: int, data) -> None:
+        if len(data):
+            # A SYNC with a counter byte: the drives (SYNC counter off, 0x1019 = 0) ignore it
+            # as malformed, so it is bad traffic, not a second clock.
+            self._counters.wrong_length += 1
+            return
+        self._integrity("foreign_sync", FeedbackIntegrityError(
+            "foreign_sync", cob.SYNC,
+            f"a SYNC 0x{cob.SYNC:03X} received from the bus (this master sent SYNC {self.sync_count}): another "
+            "SYNC producer drives the drives' cycle; only one device may produce SYNC"), False)
+
+    def _jump(self, i: int, p: int, v: int) -> None:
+        """Check node i's sample (p, v) of this SYNC against its last accepted one (see the
+        module docstring) and make it the reference."""
+        k = self.sync_count - self._ref_sync[i]
+        if self._ref_sync[i] >= 0 and k > 0:
+            period = self.period_s
+            dt = k * period
+            wall = self._t_sync - self._ref_t[i]
+            slack = 2.0 * period + (wall - dt if wall > dt else 0.0)
+            span = dt + slack
+            bound = self.max_speed_counts_per_s[i] * slack + 0.5 * self.max_accel_counts_per_s2[i] * span * span + 2.0
+            p0, v0 = self._ref_pos[i], self._ref_vel[i]
+            expected = (v0 + v) * 0.5 * dt
+            r = p - p0 - expected
+            if r > bound or r < -bound:
+                node = self.node_ids[i]
+                cob_id = cob.tpdo(self._feedback_tpdo, node)
+                self._integrity("position_jump", FeedbackIntegrityError(
+                    "position_jump", cob_id,
+                    f"drive {node}: feedback TPDO 0x{cob_id:03X} of SYNC {self.sync_count}: position {p} counts, "
+                    f"{p - p0:+d} since SYNC {self._ref_sync[i]}, where the reported velocities ({v0}, {v} counts/s) "
+                    f"give {expected:+.0f} +/- {bound:.0f} counts (speed limit {self.max_speed_counts_per_s[i]:.0f} "
+                    f"counts/s, period {period * 1e6:.0f} us): a forged or corrupt frame, or an encoder fault",
+                    node), True)
+                return  # counted only: the reference stays the last sample that made sense
+        self._ref_pos[i] = p
+        self._ref_vel[i] = v
+        self._ref_sync[i] = self.sync_count
+        self._ref_t[i] = self._t_sync
 
     def read(self) -> None:
         """Send SYNC and collect this SYNC's feedback TPDO of every node.
@@ -108,21 +262,19 @@ class CyclicExchange:
 
         Whatever is queued before the SYNC leaves arrived before it: feedback among it is
         late (of an earlier SYNC) and must not pass for this one's, or the loop would run a
-        period behind from then on. It is counted as stale; other frames are handled."""
+        period behind from then on. It is counted as stale, unless the node's feedback of the
+        last SYNC was taken and none of its deadlines passed lately: then it is a second copy of
+        it (a second producer, raised by :meth:`collect`). Other frames are handled."""
         slot = self._slot
-        size = self._feedback.size
-        counters = self._counters
         recv_raw = self._recv_raw
         dispatch = self._dispatcher.dispatch
+        outside = self._feedback_outside
         try:
             got = recv_raw(0.0)
             while got is not None:
                 cob_id, flags, data = got
                 if not flags & _NOT_PLAIN and cob_id < ID_SPACE and slot[cob_id] >= 0:
-                    if len(data) != size:
-                        counters.wrong_length += 1
-                    else:
-                        counters.stale_feedback += 1
+                    outside(slot[cob_id], data)
                 else:
                     dispatch(cob_id, flags, data)
                 got = recv_raw(0.0)
@@ -130,7 +282,9 @@ class CyclicExchange:
         except can.CanError as exc:
             raise BusError(f"CAN bus failure: {exc}") from exc
         self.sync_count += 1
-        self._deadline = self.clock() + self.feedback_timeout_s
+        self._taken = 0
+        self._t_sync = t = self.clock()
+        self._deadline = t + self.feedback_timeout_s
 
     def collect(self) -> None:
         """Wait (until the deadline :meth:`send_sync` armed) for this SYNC's feedback."""
@@ -143,9 +297,25 @@ class CyclicExchange:
         pos, vel = self.position_counts, self.velocity_counts_per_s
         recv_raw = self._recv_raw
         watch = self._watch
+        owed = self._owed
+        # The position-jump check's common case inline: the node's reference is the last SYNC
+        # and the residual within the smallest bound (the bound only grows with the wall time
+        # and the SYNCs between); anything else goes to _jump.
+        ref_pos, ref_vel, ref_sync, ref_t = self._ref_pos, self._ref_vel, self._ref_sync, self._ref_t
+        bound1 = self._bound1
+        half_period = 0.5 * self.period_s
+        sync = self.sync_count
+        previous = sync - 1
+        t_sync = self._t_sync
         while missing:
             remaining = deadline - clock()
             if remaining <= 0:
+                self._taken = self._all_mask & ~missing
+                now = clock()
+                for i in range(len(owed)):
+                    if missing >> i & 1:
+                        owed[i] += 1
+                        self._owed_t[i] = now
                 raise FeedbackTimeout([self.node_ids[i] for i in range(len(self.node_ids)) if missing >> i & 1],
                                       self.sync_count, self.feedback_timeout_s)
             try:
@@ -161,14 +331,34 @@ class CyclicExchange:
                 if len(data) != size:
                     self._counters.wrong_length += 1
                 elif missing & bit:
-                    pos[i], vel[i] = unpack(data)
+                    pos[i], vel[i] = p, v = unpack(data)
                     missing &= ~bit
-                else:
+                    if owed[i]:
+                        if clock() - self._owed_t[i] <= LATE_FEEDBACK_WINDOW_S:
+                            # maybe the late feedback of a missed SYNC: no check, a new reference
+                            ref_sync[i] = -1
+                        else:
+                            owed[i] = 0
+                    if ref_sync[i] == previous:
+                        r = p - ref_pos[i] - (v + ref_vel[i]) * half_period
+                        b = bound1[i]
+                        if -b <= r <= b:
+                            ref_pos[i] = p
+                            ref_vel[i] = v
+                            ref_sync[i] = sync
+                            ref_t[i] = t_sync
+                            continue
+                    self._jump(i, p, v)
+                elif self._late(i, clock()):
                     self._counters.stale_feedback += 1
+                else:
+                    self._taken = self._all_mask & ~missing
+                    self._integrity("second_producer", self._second_producer(i, data, self.sync_count), True)
             else:
                 self._dispatcher.dispatch(cob_id, flags, data)
                 if watch.pending is not None:
                     watch.raise_pending()
+        self._taken = self._all_mask
         nmt = self._nmt
         if nmt.watching and clock() - nmt.oldest_heartbeat_s > nmt.heartbeat_timeout_s:
             nmt.check_heartbeats()

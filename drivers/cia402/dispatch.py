@@ -23,8 +23,10 @@ from drivers.cia402.errors import BusError
 from drivers.cia402.setup import DriveSetup
 
 #: Kinds of received identifiers in the routing table. OWN: frames this master sends itself
-#: (SYNC, NMT, its RPDOs and SDO requests), seen when another master or tool shares the bus.
-UNKNOWN, FEEDBACK, STATUS, EMCY, HEARTBEAT, SDO, OWN = range(7)
+#: (NMT, its RPDOs and SDO requests), seen when another master or tool shares the bus. SYNC:
+#: the SYNC identifier; this master is the bus's one SYNC producer, so a SYNC it receives was
+#: sent by another one (the cyclic exchange subscribes to it).
+UNKNOWN, FEEDBACK, STATUS, EMCY, HEARTBEAT, SDO, OWN, SYNC = range(8)
 #: Every 11-bit identifier has a slot in the routing table.
 ID_SPACE = 0x800
 
@@ -37,7 +39,12 @@ class MasterCounters:
     wrong_length: int = 0
     error_frames: int = 0
     remote_frames: int = 0
-    stale_feedback: int = 0  # a TPDO2 outside read(), or a second one within one SYNC
+    stale_feedback: int = 0  # a TPDO2 outside read() that can be late feedback of a missed SYNC
+    #: feedback integrity (docs/bus-protocol.md, section 7): the first of each run is raised as a
+    #: FeedbackIntegrityError, the ones after it (while the drives are being stopped) are counted
+    second_producer: int = 0  # a second feedback TPDO of one node for one SYNC
+    foreign_sync: int = 0  # a SYNC on the bus this master did not send
+    position_jump: int = 0  # a position the speed limit and the reported velocity cannot explain
     sdo_unexpected: int = 0
     emcy_received: int = 0
     boot_ups: int = 0
@@ -75,13 +82,14 @@ class Dispatcher:
                                  (cob.sdo_request(nid), OWN)):
                 self.kind[cob_id] = kind
                 self.node[cob_id] = i
-        self.kind[cob.SYNC] = OWN
+        self.kind[cob.SYNC] = SYNC
         self.kind[cob.NMT] = OWN
-        self._handlers: list[Handler | None] = [None] * (OWN + 1)
+        self._handlers: list[Handler | None] = [None] * (SYNC + 1)
 
     def subscribe(self, kind: int, handler: Handler) -> None:
-        """Hand every frame of ``kind`` (STATUS, EMCY, HEARTBEAT) to ``handler``, which checks
-        its length (a wrong one counts in ``counters.wrong_length``)."""
+        """Hand every frame of ``kind`` (STATUS, EMCY, HEARTBEAT, FEEDBACK outside the
+        collection, SYNC) to ``handler``, which checks its length (a wrong one counts in
+        ``counters.wrong_length``)."""
         self._handlers[kind] = handler
 
     def send(self, cob_id: int, data: bytes) -> None:

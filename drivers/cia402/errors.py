@@ -97,3 +97,20 @@ class ConfigurationMismatch(DriveError, UserError):
 
 class BusError(DriveError, UserError):
     """The CAN bus could not be opened, or failed (bus off, interface gone)."""
+
+
+class FeedbackIntegrityError(DriveError):
+    """The bus carries feedback or SYNC frames that the drives and this master did not make
+    alone: a second producer of a node's feedback TPDO within one SYNC, a SYNC this master did
+    not send (another SYNC producer), or a position jump the drive's speed limit and the
+    reported velocity cannot explain (``docs/bus-protocol.md``, section 7).
+
+    ``node`` is the node concerned (None for a SYNC), ``cob_id`` the identifier of the frame,
+    ``kind`` one of ``second_producer``, ``foreign_sync``, ``position_jump``.
+    """
+
+    def __init__(self, kind: str, cob_id: int, message: str, node: int | None = None):
+        self.kind = kind
+        self.cob_id = cob_id
+        self.node = node
+        super().__init__(message)

@@ -48,10 +48,11 @@ from drivers.cia402 import cob
 from drivers.cia402.bus import open_bus
 from drivers.cia402.cyclic import CyclicExchange
 from drivers.cia402.dispatch import EMCY, HEARTBEAT, STATUS, Dispatcher, MasterCounters
-from drivers.cia402.errors import ConfigurationMismatch, DriveError, DriveFault, SdoAbort, SdoTimeout
+from drivers.cia402.errors import ConfigurationMismatch, DriveError, DriveFault, FeedbackTimeout, SdoAbort, SdoTimeout
 from drivers.cia402.nmt import NmtCommand, NmtState, state_name
 from drivers.cia402.nmt_master import NmtMaster
-from drivers.cia402.objects import CONTROLWORD, DEVICE_TYPE, HEARTBEAT_MS, RATED_TORQUE_MNM, STATUSWORD
+from drivers.cia402.objects import (CONTROLWORD, DEVICE_TYPE, ENCODER_INCREMENTS, HEARTBEAT_MS, MAX_MOTOR_SPEED_RPM,
+                                    MOTOR_REVOLUTIONS, RATED_TORQUE_MNM, STATUSWORD)
 from drivers.cia402.od import DriveDictionary, Value
 from drivers.cia402.sdo_client import SdoClient
 from drivers.cia402.setup import DriveSetup
@@ -70,6 +71,14 @@ __all__ = [
 
 class NodesMissing(ConfigurationMismatch):
     """Some expected nodes neither sent a heartbeat nor answered an SDO."""
+
+
+#: SYNCs in a row whose feedback may be missing in one step of the slow sequences (enable,
+#: disable) before the step fails. A lost frame costs one retry; at a loss of 5 % per frame
+#: (1 - 0.95^4 = 19 % per SYNC of four drives) four misses in a row happen once in about 800
+#: steps; more than three in a row is a bus or a drive that does not answer, and each miss
+#: already waited the slow deadline.
+STARTUP_FEEDBACK_RETRIES = 3
 
 
 class StateTransitionTimeout(DriveError):
@@ -289,6 +298,7 @@ class Cia402Master:
             if rated <= 0:
                 raise ConfigurationMismatch(f"drive {nid} reports a rated torque 0x6076 of {rated} mN m")
             self.cyclic.rated_mnm[self._index_of[nid]] = rated
+        self._read_speed_limit(nid)
         s = self.setup
         for e in s.parameter_writes(od):
             self._write_noted(nid, e.index, e.subindex, e.value, e.purpose)
@@ -315,6 +325,23 @@ class Cia402Master:
                 self._write_noted(nid, m_idx, 0, len(want.mapping), f"{kind}{n} number of mapped objects")
                 self._write_noted(nid, c_idx, 1, valid_id, f"validate {kind}{n}")
         self._write_noted(nid, *HEARTBEAT_MS, s.heartbeat_ms, "producer heartbeat time")
+
+    def _read_speed_limit(self, nid: int) -> None:
+        """The drive's max motor speed 0x6080 and encoder resolution 0x608F, for the feedback's
+        position-jump bound (the EDS defaults stay where the drive has not the object)."""
+        od = self.od[nid]
+        values = []
+        for key in (MAX_MOTOR_SPEED_RPM, ENCODER_INCREMENTS, MOTOR_REVOLUTIONS):
+            value = od.entry(*key).default if od.get(*key) is not None else None
+            if od.get(*key) is not None:
+                try:
+                    value = self.sdo_read(nid, *key)
+                except SdoAbort:
+                    pass
+            values.append(value)
+        speed, increments, revolutions = values
+        if speed and increments and revolutions:
+            self.cyclic.set_limits(self._index_of[nid], float(speed), int(increments), int(revolutions))
 
     def _write_noted(self, nid: int, index: int, sub: int, value: int, purpose: str) -> None:
         try:
@@ -343,6 +370,7 @@ class Cia402Master:
         """
         if self.nmt_master.expected != NmtState.OPERATIONAL:
             raise DriveError("the drives exchange PDOs only in OPERATIONAL: call start() before enable()")
+        self.cyclic.integrity_armed = True  # a new activation: the next integrity error is raised
         self.torque_unm[:] = 0
         self.refresh_statuswords()
         for i, s in enumerate(self.statusword):
@@ -379,8 +407,19 @@ class Cia402Master:
         for i in todo:
             self.controlword[i] = command
         deadline = self.clock() + timeout_s
+        lost = 0
         while True:
-            self.cycle()
+            try:
+                self.cycle()
+            except FeedbackTimeout:
+                # A frame lost on the bus is not a broken link: retry a few SYNCs (a controlword
+                # the drive did not apply yet is sent again with the next one).
+                lost += 1
+                if lost > STARTUP_FEEDBACK_RETRIES:
+                    raise
+                deadline += self.feedback_timeout_s  # the time waited is not the drive's
+                continue
+            lost = 0
             late = [i for i in todo if decode_state(int(self.statusword[i])) not in reached]
             if not late:
                 return

@@ -45,7 +45,9 @@ class CanOptions:
     #: lock-step: the emulator answers a SYNC once it has integrated, so every cycle waits long
     lockstep: bool = True
     #: deadline for the slow steps (configuration, enabling; every cycle in lock-step);
-    #: default 1.0 s in lock-step, 0.5 s in real time
+    #: default 0.5 s in both. In lock-step it must be shorter than the drives' lock-step SYNC
+    #: timeout (DriveSetup.lockstep_sync_timeout_ms, 1000 ms): a lost feedback is then named
+    #: by the master (FeedbackTimeout) before the drives fault "SYNC lost" (0x8700)
     feedback_timeout_s: float | None = None
     discover_timeout_s: float = 10.0
     heartbeat_ms: int = 100
@@ -83,11 +85,18 @@ class CanHardware(HardwareInterface):
         else:
             self.setup = o.profile.setup(period_us, sync_watchdog_periods=int(o.sync_watchdog_periods), heartbeat_ms=o.heartbeat_ms)
             eds_path = o.profile.eds
+        drive_sync_timeout_s = self.setup.lockstep_sync_timeout_ms * 1e-3
         if feedback_timeout_s is None:
             # Generous while configuring and enabling (and for every cycle in lock-step, where
             # the emulator answers when it has integrated). A real-time run switches to a
-            # deadline of about a period with enter_cyclic() once the drives are enabled.
-            feedback_timeout_s = 1.0 if lockstep else 0.5
+            # deadline of about a period with enter_cyclic() once the drives are enabled. In
+            # lock-step, half the drives' SYNC timeout: the master's deadline passes first, so
+            # a lost or corrupt frame is reported as what it is, not as the drives' SYNC loss.
+            feedback_timeout_s = 0.5 * drive_sync_timeout_s if lockstep else 0.5
+        elif lockstep and feedback_timeout_s >= drive_sync_timeout_s:
+            raise ValueError(
+                f"feedback timeout {feedback_timeout_s} s: in lock-step it must be shorter than the drives' "
+                f"lock-step SYNC timeout ({drive_sync_timeout_s} s), or a lost feedback is reported as SYNC lost")
         self.slow_feedback_timeout_s = feedback_timeout_s
         self.masters = [Cia402Master(b, g, setup=self.setup, eds_path=eds_path, feedback_timeout_s=feedback_timeout_s, pdo_format=o.pdo_format)
                         for b, g in zip(buses, groups)]
