@@ -46,6 +46,7 @@ class EmulatorOptions:
     busy_poll_us: float | None = None
     inject: tuple[str, ...] = ()
     seed: int = 0
+    allow_remote_faults: bool = False  # an SDO write of 0x2F00 raises that fault (else refused)
     # the timing of a physical bus (real time only)
     bus_timing: bool = False
     bitrate: int = 1_000_000
@@ -149,7 +150,8 @@ def build(options: EmulatorOptions, open_bus: Callable[[], can.BusABC]) -> Emula
         try:
             emulator = Emulator(bus, plant, node_ids=options.node_ids, lockstep=options.lockstep, eds_path=options.eds_path(),
                                 cycle_period_s=options.cycle_period_s, advance_step_s=options.advance_step_s,
-                                busy_poll_s=options.busy_poll_s, faults=plan)
+                                busy_poll_s=options.busy_poll_s, faults=plan,
+                                allow_remote_faults=options.allow_remote_faults)
         except ValueError as exc:
             raise UserError(str(exc)) from exc
     except BaseException:

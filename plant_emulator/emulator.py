@@ -87,7 +87,8 @@ class Emulator:
                  clock: Callable[[], float] = time.monotonic, poll_interval_s: float = 1e-3,
                  recv_timeout_s: float = 0.02, busy_poll_s: float = 0.0,
                  cycle_period_s: float | None = None, faults: FaultPlan | None = None,
-                 exit: Callable[[int], None] = os._exit, advance_step_s: float | None = None):
+                 exit: Callable[[int], None] = os._exit, advance_step_s: float | None = None,
+                 allow_remote_faults: bool = False):
         self.bus = bus
         self.plant = plant
         self.clock = clock
@@ -105,7 +106,8 @@ class Emulator:
                                 dictionary=rated_dictionary(DriveDictionary.from_eds(eds_path, nid), ratings),
                                 internal=(rated_dictionary(DriveDictionary.from_eds(None, nid), ratings)
                                           if eds_path is not None else None),
-                                on_sample_plan_change=self._invalidate_sample_plan)
+                                on_sample_plan_change=self._invalidate_sample_plan,
+                                allow_remote_faults=allow_remote_faults)
                       for nid in node_ids]
         period = cycle_period_s or getattr(plant, "cycle_period_s", None)
         if not period:

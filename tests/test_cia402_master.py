@@ -31,13 +31,14 @@ CPR = 1_280_000
 
 
 class Rig:
-    def __init__(self, setup: DriveSetup | None = None, node_ids=(1, 2, 3, 4), **master_kw):
+    def __init__(self, setup: DriveSetup | None = None, node_ids=(1, 2, 3, 4), *, allow_remote_faults=False,
+                 **master_kw):
         channel = "ms" + uuid.uuid4().hex[:8]
         self.master_bus = can.Bus(interface="virtual", channel=channel)
         self.emu_bus = can.Bus(interface="virtual", channel=channel)
         self.foreign = can.Bus(interface="virtual", channel=channel)
         self.plant = BenchPlant()
-        self.emulator = Emulator(self.emu_bus, self.plant)
+        self.emulator = Emulator(self.emu_bus, self.plant, allow_remote_faults=allow_remote_faults)
         kw = dict(feedback_timeout_s=2.0, heartbeat_timeout_factor=10.0, sdo_timeout_s=1.0)
         kw.update(master_kw)
         self.master = Cia402Master(self.master_bus, node_ids, setup=setup, **kw)
@@ -150,7 +151,15 @@ def test_overspeed_fault(rig):
     assert (e.value.node, e.value.emcy_code) == (3, 0x8400)
 
 
-def test_drive_fault_emcy_becomes_drive_fault(rig):
+@pytest.fixture
+def remote_faults_rig():
+    r = Rig(allow_remote_faults=True)
+    yield r
+    r.close()
+
+
+def test_drive_fault_emcy_becomes_drive_fault(remote_faults_rig):
+    rig = remote_faults_rig
     m = rig.master
     rig.bring_up()
     m.cycle()

@@ -19,10 +19,11 @@ CPR = 1_280_000
 class Harness:
     """A node and the frames it sent; helpers speak SDO/NMT/PDO to it like a master."""
 
-    def __init__(self, lockstep: bool = True):
+    def __init__(self, lockstep: bool = True, allow_remote_faults: bool = False):
         self.sent: list[tuple[int, bytes]] = []
         self.now = 0.0
-        self.node = DriveNode(NODE, lambda c, d: self.sent.append((c, bytes(d))), lockstep=lockstep)
+        self.node = DriveNode(NODE, lambda c, d: self.sent.append((c, bytes(d))), lockstep=lockstep,
+                              allow_remote_faults=allow_remote_faults)
         self.node.boot(self.now)
 
     def take(self, cob_id: int | None = None) -> list[bytes]:
@@ -377,7 +378,16 @@ def test_overspeed_fault(h):
     assert _emcy(h)[-1] == (0x8400, 0x21)
 
 
-def test_fault_injection_over_sdo(h):
+def test_fault_injection_over_sdo_is_refused_unless_allowed(h):
+    h.enable()
+    assert h.write(0x2F00, 0, 0x9000) == AbortCode.CANNOT_STORE  # 0x08000020: not on this drive
+    assert h.node.state is State.OPERATION_ENABLED and not h.node.faults
+    h.node.inject_fault(0x5000)  # local injection (edcal emulate --inject) is not affected
+    assert h.node.faults[-1].emcy_code == 0x5000
+
+
+def test_fault_injection_over_sdo():
+    h = Harness(allow_remote_faults=True)
     h.enable()
     assert h.write(0x2F00, 0, 0x9000) == 0
     assert h.node.state is State.FAULT_REACTION_ACTIVE

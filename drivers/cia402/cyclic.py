@@ -201,8 +201,8 @@ class CyclicExchange:
             "second_producer", cob_id,
             f"drive {node}: a second feedback TPDO 0x{cob_id:03X} for SYNC {sync} (position {p} counts, "
             f"velocity {v} counts/s) after the one taken (position {int(self.position_counts[i])}, velocity "
-            f"{int(self.velocity_counts_per_s[i])}): another producer sends node {node}'s feedback on the bus",
-            node)
+            f"{int(self.velocity_counts_per_s[i])}): another producer sends node {node}'s feedback on the bus "
+            "(or another SYNC producer makes the drive answer twice)", node)
 
     def _sync_received(self, _i: int, data) -> None:
         if len(data):

@@ -75,6 +75,9 @@ def register(subparsers) -> None:
     p.add_argument("--inject", action="append", default=[], metavar="SPEC",
                    help="inject a fault (repeatable); SPEC grammar below")
     p.add_argument("--seed", type=int, default=0, help="seed of the random choices of --inject (drops, garbage)")
+    p.add_argument("--allow-remote-faults", action="store_true",
+                   help="let an SDO write of 0x2F00 raise that drive fault (commissioning drills); without "
+                        "it any device on the bus is refused (abort 0x08000020)")
     p.add_argument("--json", metavar="PATH", default=None,
                    help="also write the end report as JSON to PATH ('-' for stdout)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -140,7 +143,8 @@ def _options(args: argparse.Namespace) -> EmulatorOptions:
     return EmulatorOptions(
         node_ids=node_ids, lockstep=bool(args.lockstep), plant=args.plant, scenario=args.scenario,
         robot=args.robot, cycle_period_us=args.cycle_period_us, substeps=args.substeps,
-        busy_poll_us=args.busy_poll_us, inject=tuple(args.inject), seed=args.seed, bus_timing=args.bus_timing,
+        busy_poll_us=args.busy_poll_us, inject=tuple(args.inject), seed=args.seed,
+        allow_remote_faults=args.allow_remote_faults, bus_timing=args.bus_timing,
         bitrate=args.bitrate, data_bitrate=args.data_bitrate, host_queue=args.host_queue,
         node_queue=args.node_queue, drive_profile=args.drive_profile)
 

@@ -73,13 +73,20 @@ class DriveNode:
     ``lockstep`` selects how the SYNC-loss watchdog measures time: in lock-step the
     plant's time moves only on SYNC, so the watchdog is a wall-time timeout
     (0x2100:03, ms); otherwise it is 0x2100:02 nominal periods of 0x1006.
+
+    ``allow_remote_faults``: an SDO write of the fault injection object 0x2F00 raises that
+    fault. Off by default, because any device on the bus can write it: the download is then
+    aborted with 0x08000020 (data cannot be transferred or stored), not 0x06010002 (read
+    only), since the object is writable as its EDS says, only not on this drive as started.
+    Local injection (``inject_fault``, ``edcal emulate --inject``) is not affected.
     """
 
     def __init__(self, node_id: int, send: Send, *, dictionary: DriveDictionary | None = None,
                  lockstep: bool = True, sdo_timeout_s: float = 1.0,
                  on_sample_plan_change: Callable[[], None] | None = None,
-                 internal: DriveDictionary | None = None):
+                 internal: DriveDictionary | None = None, allow_remote_faults: bool = False):
         self.node_id = cob.check_node_id(node_id)
+        self.allow_remote_faults = allow_remote_faults
         self._send_raw = send
         #: Called whenever :attr:`fast_sample` or the set of early TPDOs may have changed.
         self._on_sample_plan_change = on_sample_plan_change
@@ -481,6 +488,9 @@ class DriveNode:
         return entry.encode(self._values[(entry.index, entry.subindex)])
 
     def _sdo_write(self, entry: ObjectEntry, data: bytes) -> None:
+        if (entry.index, entry.subindex) == FAULT_INJECTION and not self.allow_remote_faults:
+            raise ObjectAccessError(AbortCode.CANNOT_STORE, entry.index, entry.subindex,
+                                    "remote fault injection is off: start the emulator with --allow-remote-faults")
         value = entry.decode(data)
         entry.check_range(value)
         self._write_value(entry, value)
