@@ -71,6 +71,17 @@ def moving(k, velocity=1_000_000):
     return [feedback(n, p + n, velocity) for n in (1, 2, 3, 4)]
 
 
+def moving_with(at_sync, *inserts):
+    """``moving`` feedback, with ``(index, frame)`` inserted into SYNC ``at_sync``'s."""
+    def on_sync(k):
+        frames = moving(k)
+        if k == at_sync:
+            for index, f in inserts:
+                frames.insert(index, f)
+        return frames
+    return on_sync
+
+
 def scripted(on_sync):
     clock = Clock()
     bus = ScriptedBus(clock)
@@ -86,13 +97,8 @@ def run_cycles(m, clock, n):
 
 
 def test_a_second_feedback_tpdo_within_one_sync_is_a_second_producer():
-    def on_sync(k):
-        frames = moving(k)
-        if k == 5:  # a copy of node 2's feedback, 6000 counts off, before node 4's own
-            frames.insert(3, feedback(2, 6000 + 500, 1_000_000))
-        return frames
-
-    m, bus, clock = scripted(on_sync)
+    # a copy of node 2's feedback, 6000 counts off, before node 4's own
+    m, bus, clock = scripted(moving_with(5, (3, feedback(2, 6000 + 500, 1_000_000))))
     run_cycles(m, clock, 4)
     with pytest.raises(FeedbackIntegrityError, match=r"drive 2: a second feedback TPDO 0x282 for SYNC 5 "
                                                      r"\(position 6500 counts.*another producer") as e:
@@ -102,10 +108,7 @@ def test_a_second_feedback_tpdo_within_one_sync_is_a_second_producer():
 
 
 def test_a_copy_after_the_feedback_was_taken_is_caught_before_the_next_sync():
-    def on_sync(k):
-        return moving(k) + ([feedback(3, 7000, 0)] if k == 3 else [])  # after all four were taken
-
-    m, bus, clock = scripted(on_sync)
+    m, bus, clock = scripted(moving_with(3, (4, feedback(3, 7000, 0))))  # after all four were taken
     run_cycles(m, clock, 3)  # SYNC 3 completes: the copy is still on the bus
     with pytest.raises(FeedbackIntegrityError, match=r"drive 3: a second feedback TPDO 0x283 for SYNC 3"):
         run_cycles(m, clock, 1)  # drained before SYNC 4, raised with SYNC 4's feedback
@@ -139,14 +142,8 @@ def test_late_feedback_of_a_missed_sync_stays_stale():
 
 
 def test_a_sync_the_master_did_not_send_is_another_sync_producer():
-    def on_sync(k):
-        frames = moving(k)
-        if k == 2:
-            frames.insert(1, (0x080, 0, bytearray()))  # a SYNC from another device
-            frames.insert(1, (0x080, 0, bytearray(b"\x07")))  # with a counter: malformed here
-        return frames
-
-    m, bus, clock = scripted(on_sync)
+    m, bus, clock = scripted(moving_with(2, (1, (0x080, 0, bytearray())),  # a SYNC from another device
+                                         (1, (0x080, 0, bytearray(b"\x07")))))  # with a counter: malformed here
     run_cycles(m, clock, 1)
     with pytest.raises(FeedbackIntegrityError, match=r"a SYNC 0x080 received from the bus \(this master sent "
                                                      r"SYNC 2\): another SYNC producer") as e:
