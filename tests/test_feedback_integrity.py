@@ -303,3 +303,16 @@ def test_remote_fault_injection_is_refused_unless_the_emulator_allows_it(process
         finally:
             emu.terminate()
             emu.wait(20)
+
+
+def test_a_corrupt_feedback_in_lockstep_is_a_missing_cycle_not_a_sync_loss(processes, uvcan_channel, tmp_path):
+    """The master's lock-step deadline (0.5 s) passes before the drives' lock-step SYNC timeout
+    (1000 ms): a TPDO2 one byte short is one cycle of missing feedback, which the cycle step
+    bridges; the drives never fault "SYNC lost" (0x8700)."""
+    report = tmp_path / "emulator.json"
+    result = lockstep_run(processes, uvcan_channel, tmp_path, "--inject", "corrupt:sync=400,mode=length,node=2",
+                          "--json", str(report), duration="0.2")
+    assert result["stop_reason"] == "completed", result["stop_reason"]
+    emu = json.loads(report.read_text())
+    assert emu["frames_corrupted"] == 1
+    assert not any(n["faults"] for n in emu["nodes"]), emu["nodes"]
