@@ -119,9 +119,15 @@ class CyclicExchange:
         self.max_speed_counts_per_s = [0.0] * n
         self.max_accel_counts_per_s2 = [0.0] * n
         self._bound1 = [0.0] * n
+        # From the EDS until configure() reads the drives; a drive whose EDS has not 0x6080 and
+        # 0x608F gives no speed limit to derive a bound from, and its positions are not checked.
+        keys = (MAX_MOTOR_SPEED_RPM, ENCODER_INCREMENTS, MOTOR_REVOLUTIONS)
+        speed, increments, revolutions = (od.entry(*k).default if od.get(*k) is not None else None for k in keys)
         for i in range(n):
-            self.set_limits(i, float(od.entry(*MAX_MOTOR_SPEED_RPM).default),
-                            int(od.entry(*ENCODER_INCREMENTS).default), int(od.entry(*MOTOR_REVOLUTIONS).default))
+            if speed and increments and revolutions:
+                self.set_limits(i, float(speed), int(increments), int(revolutions))
+            else:
+                self.max_speed_counts_per_s[i] = self.max_accel_counts_per_s2[i] = self._bound1[i] = math.inf
         # The feedback slot of every identifier: the node's index for its feedback TPDO, else -1
         # (one list lookup tells feedback from anything else).
         self._slot = [dispatcher.node[c] if dispatcher.kind[c] == FEEDBACK else -1 for c in range(ID_SPACE)]

@@ -328,16 +328,17 @@ class Cia402Master:
 
     def _read_speed_limit(self, nid: int) -> None:
         """The drive's max motor speed 0x6080 and encoder resolution 0x608F, for the feedback's
-        position-jump bound (the EDS defaults stay where the drive has not the object)."""
+        position-jump bound (the EDS default where the drive refuses the read; a drive whose EDS
+        has not the objects keeps no bound)."""
         od = self.od[nid]
         values = []
         for key in (MAX_MOTOR_SPEED_RPM, ENCODER_INCREMENTS, MOTOR_REVOLUTIONS):
-            value = od.entry(*key).default if od.get(*key) is not None else None
+            value = None
             if od.get(*key) is not None:
                 try:
                     value = self.sdo_read(nid, *key)
                 except SdoAbort:
-                    pass
+                    value = od.entry(*key).default
             values.append(value)
         speed, increments, revolutions = values
         if speed and increments and revolutions:
