@@ -117,7 +117,8 @@ def test_a_copy_after_the_feedback_was_taken_is_caught_before_the_next_sync():
 
 def test_late_feedback_of_a_missed_sync_stays_stale():
     """Node 3's feedback of SYNC 3 misses its deadline, arrives before SYNC 4 (drained) and once
-    more within SYNC 6 after a second miss: counted as stale both times, never an attack."""
+    more after SYNC 6's own after a second miss; node 1's of SYNC 8 comes within SYNC 9 before
+    its own: counted as stale every time, never an attack."""
     def on_sync(k):
         frames = moving(k)
         if k in (3, 5):
@@ -126,19 +127,26 @@ def test_late_feedback_of_a_missed_sync_stays_stale():
             frames.insert(0, feedback(3, 303, 1_000_000))  # SYNC 3's, queued before SYNC 4 left
         if k == 6:
             frames.append(feedback(3, 503, 1_000_000))  # SYNC 5's, after SYNC 6's own was taken
+        if k == 8:
+            del frames[0]
+        if k == 9:
+            frames.insert(0, feedback(1, 801, 1_000_000))  # SYNC 8's, within SYNC 9, before its own
         return frames
 
     m, bus, clock = scripted(on_sync)
     run_cycles(m, clock, 2)
-    for k in (3, 4, 5, 6, 7):
-        if k in (3, 5):
+    for k in range(3, 10):
+        if k in (3, 5, 8):
             with pytest.raises(FeedbackTimeout):
                 run_cycles(m, clock, 1)
         else:
             run_cycles(m, clock, 1)
-    assert m.counters.stale_feedback == 2
+        if k == 7:
+            assert list(m.position_counts) == [701, 702, 703, 704]
+    assert m.counters.stale_feedback == 3
     assert m.counters.second_producer == 0 and m.counters.position_jump == 0
-    assert list(m.position_counts) == [701, 702, 703, 704]
+    # the late frame that came first was taken (as before); SYNC 9's own was the stale one
+    assert list(m.position_counts) == [801, 902, 903, 904]
 
 
 def test_a_sync_the_master_did_not_send_is_another_sync_producer():
