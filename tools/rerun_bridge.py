@@ -210,21 +210,28 @@ class TelemetryBridge:
         self._accept_rows(header, rows, now)
 
     def _handle_arrow(self, payload: bytes, now: float) -> None:
-        """Wire version 2: an Arrow IPC stream per batch (rt_controller.telemetry.arrow_wire)."""
-        # Imported on the first batch: `edcal --help` loads this module and needs no pyarrow.
-        from rt_controller.telemetry.arrow_wire import decode_batch
+        """Wire version 2: an Arrow IPC stream per batch (rt_controller.telemetry.arrow_wire).
 
-        decoded = self._decoded(decode_batch, payload)
+        A deferring bridge keeps each batch as Arrow decoded it (zero-copy over the payload)
+        and converts the rows when it writes, after the run: while the loop runs it only
+        accounts for what arrived."""
+        # Imported on the first batch: `edcal --help` loads this module and needs no pyarrow.
+        from rt_controller.telemetry.arrow_wire import batch_cycles, batch_rows, read_batch
+
+        decoded = self._decoded(read_batch, payload)
         if decoded is None or not self._accept_run(decoded[0]):
             return
-        header, rows = decoded
+        header, batch, dtype = decoded
         if self._dtype is None:
-            self._dtype = rows.dtype
-        elif rows.dtype != self._dtype:
+            self._dtype = dtype
+        elif dtype != self._dtype:
             self.loss.malformed += 1
             self._warn_once("schema", "a batch's columns differ from the run's first batch; ignored")
             return
-        self._accept_rows(header, rows, now)
+        if self.defer:
+            self._accept_rows(header, batch, now, cycles=batch_cycles(batch))
+        else:
+            self._accept_rows(header, batch_rows(batch, dtype), now)
 
     def _decoded(self, decode, payload):
         """``decode(payload)``, or None with the sample counted as malformed."""
@@ -250,8 +257,10 @@ class TelemetryBridge:
             return False
         return True
 
-    def _accept_rows(self, header: BatchHeader, rows: np.ndarray, now: float) -> None:
-        if not self.loss.observe(header, rows["cycle"]):
+    def _accept_rows(self, header: BatchHeader, rows, now: float, cycles: np.ndarray | None = None) -> None:
+        """``rows``: the batch's structured rows, or (deferring) its Arrow record batch with
+        its ``cycles``, converted when written."""
+        if not self.loss.observe(header, rows["cycle"] if cycles is None else cycles):
             return
         self._pending.append(rows)
         self._pending_rows += len(rows)
@@ -286,6 +295,10 @@ class TelemetryBridge:
             if self.meta is None and now - self._pending_since < self.meta_wait_s:
                 return
         self._ensure_writer()
+        if self.defer:
+            from rt_controller.telemetry.arrow_wire import batch_rows
+
+            self._pending = [b if isinstance(b, np.ndarray) else batch_rows(b, self._dtype) for b in self._pending]
         rows = np.concatenate(self._pending) if len(self._pending) > 1 else self._pending[0]
         self._pending.clear()
         self._pending_rows = 0

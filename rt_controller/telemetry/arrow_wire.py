@@ -141,9 +141,10 @@ def _layout(schema: pa.Schema) -> tuple[np.dtype, int]:
     return hit
 
 
-def decode_batch(payload) -> tuple[BatchHeader, np.ndarray]:
-    """The header fields and the rows (a structured array) of one Arrow batch sample;
-    ``WireFormatError`` if it is not one."""
+def read_batch(payload) -> tuple[BatchHeader, pa.RecordBatch, np.dtype]:
+    """The header fields, the record batch (its columns still Arrow's, zero-copy over the
+    payload) and the rows' dtype of one Arrow batch sample; ``WireFormatError`` if it is not one.
+    What a reader needs to account for a batch, without converting its rows yet."""
     try:
         reader = pa.ipc.open_stream(pa.py_buffer(payload))
         schema = reader.schema
@@ -170,11 +171,28 @@ def decode_batch(payload) -> tuple[BatchHeader, np.ndarray]:
     if columns_hash != shash:
         raise WireFormatError("the batch's columns do not match its edcal.schema_hash")
     batch = batches[0]
+    header = BatchHeader(ARROW_WIRE_VERSION, 0, shash, run_id, seq, first, batch.num_rows, dtype.itemsize, dropped)
+    return header, batch, dtype
+
+
+def batch_cycles(batch: pa.RecordBatch) -> np.ndarray:
+    """The cycle numbers of a record batch (what the loss accounting reads)."""
+    return batch.column("cycle").to_numpy(zero_copy_only=False)
+
+
+def batch_rows(batch: pa.RecordBatch, dtype: np.dtype) -> np.ndarray:
+    """The rows of a record batch as the structured array of the cycle records."""
     n = batch.num_rows
     rows = np.empty(n, dtype=dtype)
-    for name, col in zip(schema.names, batch.columns):
+    for name, col in zip(batch.schema.names, batch.columns):
         sub = dtype.fields[name][0]
         values = col.flatten() if pa.types.is_fixed_size_list(col.type) else col
         rows[name] = values.to_numpy(zero_copy_only=False).reshape((n, *sub.shape))
-    header = BatchHeader(ARROW_WIRE_VERSION, 0, shash, run_id, seq, first, n, dtype.itemsize, dropped)
-    return header, rows
+    return rows
+
+
+def decode_batch(payload) -> tuple[BatchHeader, np.ndarray]:
+    """The header fields and the rows (a structured array) of one Arrow batch sample;
+    ``WireFormatError`` if it is not one."""
+    header, batch, dtype = read_batch(payload)
+    return header, batch_rows(batch, dtype)
