@@ -74,6 +74,10 @@ _SCHEMA: dict[str, dict[str, tuple[str, str]]] = {
     "joints": {"offset_counts": ("int4", "counts"), "direction": ("sign4", ""), "counts_per_rev": ("posint4", "counts/rev")},
 }
 
+#: Upper bounds of the plausible body values (field name -> (bound, unit)).
+_PLAUSIBLE = {"mass": (1000.0, "kg"), "inertia": (100.0, "kg m^2"), "rotor_inertia": (100.0, "kg m^2"), "radius": (10.0, "m")}
+_I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
+
 #: Fields a description may leave out, and what they default to.
 _OPTIONAL = {"joints.counts_per_rev": "the [encoder] resolution for every joint"}
 
@@ -272,6 +276,17 @@ def description_from_dict(data: dict[str, Any], origin: str = "<dict>") -> Robot
             f"drive.continuous_torque = {v['drive.continuous_torque']}: larger than drive.peak_torque "
             f"= {v['drive.peak_torque']} N m"
         )
+    # Plausibility bounds: beyond them a value is a unit slip (grams as kilograms, mm as m),
+    # and the plant, the lumped model and the drive ratings built from it would be nonsense.
+    for dotted in [k for k in v if k.startswith("bodies.") or k.startswith("scenarios.")]:
+        bound = _PLAUSIBLE.get(dotted.rsplit(".", 1)[1])
+        if bound is not None and v[dotted] > bound[0]:
+            problems.append(f"{dotted} = {v[dotted]!r}: more than {bound[0]:g} {bound[1]}, no part of a robot of this size "
+                            "weighs that: check the unit")
+    offsets = v["joints.offset_counts"]
+    if any(not _I32_MIN <= int(o) <= _I32_MAX for o in offsets):
+        problems.append(f"joints.offset_counts = {list(offsets)}: each must fit the drives' 32-bit position "
+                        f"(0x6064, INTEGER32: {_I32_MIN}..{_I32_MAX} counts)")
     for key in ("x_range", "y_range", "alpha_range"):
         lo, hi = v[f"workspace.{key}"]
         home_i = {"x_range": 0, "y_range": 1, "alpha_range": 2}[key]

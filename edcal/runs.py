@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import platform
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,7 +16,7 @@ from dualv.description import SCENARIOS, RobotDescription, load_description
 from dualv.trajectory import Trajectory, build_trajectory
 from rt_controller.config import ControllerConfig, load_controller_config
 from rt_controller.controller import Controller
-from rt_controller.telemetry.record import empty_records
+from rt_controller.telemetry.record import CYCLE_DTYPE, empty_records
 from user_errors import UserError
 
 DEFAULT_DURATION_S = 20.0
@@ -69,10 +70,27 @@ def prepare_run(
     if rate_hz is not None:
         overrides["loop.rate_hz"] = rate_hz
     config = load_controller_config(controller, controller_config, overrides=overrides or None)
+    if keep_records:
+        check_records_fit(round(duration_s * config.rate_hz))
     trajectory = build_trajectory(desc, config.rate_hz, duration_s)
     records = empty_records(trajectory.n_samples) if keep_records else None
     ctrl = Controller(config, desc, trajectory, records=records if records is not None else empty_records(1))
     return PreparedRun(desc, config, trajectory, ctrl, scenario, records)
+
+
+def check_records_fit(n_cycles: int, share: float = 0.5) -> None:
+    """Refuse, before allocating, a run whose telemetry rows kept in memory (one per cycle)
+    would take more than ``share`` of this machine's memory."""
+    need = n_cycles * CYCLE_DTYPE.itemsize
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # not a POSIX system: nothing to compare with
+        return
+    if need > share * total:
+        raise UserError(
+            f"a run of {n_cycles} cycles keeps {need / 1e9:.1f} GB of telemetry rows in memory ({CYCLE_DTYPE.itemsize} B per "
+            f"cycle), more than {share:.0%} of this machine's {total / 1e9:.1f} GB: give a shorter --duration or a lower "
+            "--rate, or record without keeping every row (no --rrd / --plots)")
 
 
 def result_record(run: PreparedRun, cycles: int, wall_s: float, stop_reason: str, extra: dict | None = None) -> dict:

@@ -27,6 +27,10 @@ from user_errors import ConfigError
 from dualv.tomlconfig import format_problems, is_number, load_toml, suggest, unwrap
 
 CONTROLLERS = ("pd", "dcal", "edcal")
+#: The following-error limit may not exceed the cycle step's divergence bound (SafetyLimits).
+MAX_FOLLOWING_ERROR_RAD = 0.5
+#: The fastest rate a configuration may ask for (twice the paper's 10 kHz).
+MAX_RATE_HZ = 20_000.0
 DEFAULT_CONFIG = "controller_default.toml"
 
 
@@ -200,6 +204,14 @@ def config_from_dict(kind: str, data: dict[str, Any], origin: str = "<dict>", ov
         delta_v = num("edcal.delta_v", "pos", " (delta_v > 0 keeps the gain finite at r = 0, eq. 13b)")
     torque_limit = num("limits.torque", "pos")
     following_error = num("limits.following_error", "pos")
+    if following_error > MAX_FOLLOWING_ERROR_RAD:
+        problems.append(f"limits.following_error = {following_error!r}: at most {MAX_FOLLOWING_ERROR_RAD} rad; a larger limit "
+                        "switches the following-error protection off (the loop also stops a run whose joint error "
+                        f"passes {MAX_FOLLOWING_ERROR_RAD} rad as diverged)")
+    if rate > MAX_RATE_HZ:
+        problems.append(f"loop.rate_hz = {rate!r}: at most {MAX_RATE_HZ:g} Hz; a shorter period than "
+                        f"{1e6 / MAX_RATE_HZ:g} us leaves no time for a CiA 402 cycle (SYNC, four TPDOs, four RPDOs) "
+                        "even on CAN FD, nor for the law itself")
 
     gain = raw["adaptation.gain"]
     K = _matrix2(gain)

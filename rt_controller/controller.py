@@ -11,12 +11,14 @@ its command.
 from __future__ import annotations
 
 import abc
+import math
 
 import numpy as np
 
 from rt_controller import laws, tracking
 from rt_controller.desired_terms import D_FF, D_QD_DOT, D_R, D_YU, build_desired_terms
 from rt_controller.telemetry.record import empty_records
+from user_errors import ConfigError
 
 
 class CycleController(abc.ABC):
@@ -48,6 +50,36 @@ class CycleController(abc.ABC):
         """Run the kernels once on scratch data, before the first deadline."""
 
 
+def check_against_robot(config, desc) -> None:
+    """Refuse a configuration that switches a protection off on this robot: a torque limit above
+    the drives' peak torque (the drives would clamp what the law believes it commands), or a
+    gain so high that one encoder count of position error, or one count per period of velocity
+    error, asks for more than the peak torque (the law would act as a relay on quantization
+    noise). For EDCAL the gains compared are its floor gains at delta_p, delta_v (eq. 13a, 13b)."""
+    problems = []
+    peak = float(desc.peak_torque)
+    if config.torque_limit > peak:
+        problems.append(f"limits.torque = {config.torque_limit!r}: more than the drives' peak torque {peak:g} N m "
+                        "(drive.peak_torque of the robot description)")
+    count_rad = 2.0 * math.pi / float(np.max(desc.joint_counts_per_rev))
+    kp_max = peak / count_rad
+    kv_max = peak / (count_rad * config.rate_hz)
+    if config.kind == "edcal":
+        kp, kv = config.kp0 * config.delta_p ** (config.alpha_p - 1.0), config.kv0 * config.delta_v ** (config.alpha_v - 1.0)
+        names = ("edcal.kp0 (its floor gain kp0 delta_p^(alpha_p - 1))", "edcal.kv0 (its floor gain kv0 delta_v^(alpha_v - 1))")
+    else:
+        kp, kv = config.kp, config.kv
+        names = (f"{config.kind}.kp", f"{config.kind}.kv")
+    if kp > kp_max:
+        problems.append(f"{names[0]} = {kp:.4g} N m/rad: more than {kp_max:.4g}, where one encoder count of error "
+                        f"({count_rad:.3g} rad) already asks for the peak torque")
+    if kv > kv_max:
+        problems.append(f"{names[1]} = {kv:.4g} N m s/rad: more than {kv_max:.4g}, where one count per period of velocity "
+                        f"error ({count_rad * config.rate_hz:.3g} rad/s) already asks for the peak torque")
+    if problems:
+        raise ConfigError(f"controller configuration {config.path}: " + "; ".join(problems))
+
+
 class ZeroCommand(CycleController):
     """Commands nothing (the drives are disabled): the law of the idle warm-up."""
 
@@ -73,6 +105,7 @@ class Controller(CycleController):
     def __init__(self, config, desc, trajectory, records: np.ndarray | None = None):
         if abs(trajectory.rate_hz - config.rate_hz) > 1e-9 * config.rate_hz:
             raise ValueError(f"trajectory tabulated at {trajectory.rate_hz} Hz for a {config.rate_hz} Hz controller")
+        check_against_robot(config, desc)
         self.config = config
         self.desc = desc
         self.trajectory = trajectory

@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit
 
 from rt_controller import laws
+from rt_controller.config import MAX_FOLLOWING_ERROR_RAD
 from rt_controller.controller import CycleController
 from rt_controller.hardware.base import FeedbackMissing, HardwareError, HardwareInterface
 from rt_controller.tracking import M_MAX_ABS_E
@@ -67,7 +68,7 @@ class SafetyLimits:
     max_missing_feedback: int = 10  # cycles in a row without feedback before the run stops
     predicted_cycles: int = 3  # of those, computed from predicted joints
     hold_decay: float = 0.9  # then: the last command, times this per cycle
-    diverged_joint_error_rad: float = 0.5  # any joint error beyond this ends the run
+    diverged_joint_error_rad: float = MAX_FOLLOWING_ERROR_RAD  # any joint error beyond this ends the run
 
     def __post_init__(self) -> None:
         if self.max_missing_feedback < 1:
