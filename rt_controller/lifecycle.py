@@ -40,9 +40,9 @@ import numpy as np
 from dualv import kinematics as kin
 from dualv.trajectory import build_trajectory, point_to_point
 from rt_controller.controller import Controller, CycleController, ZeroCommand
-from rt_controller.cycle import Phase, SafetyLimits
+from rt_controller.cycle import Phase, SafetyLimits, warm_up_step_kernels
 from rt_controller.hardware.base import FeedbackMissing, HardwareError, HardwareInterface
-from rt_controller.loop import ControlLoop, LoopResult, warm_up_loop_kernels
+from rt_controller.loop import ControlLoop, LoopResult
 
 #: Reads before the cyclic deadline whose feedback may be lost in a row (the same number as the
 #: CiA 402 driver's enable sequence, ``drivers.cia402.master.STARTUP_FEEDBACK_RETRIES``; the life
@@ -169,7 +169,7 @@ class RunLifecycle:
         """Load every kernel of the cycle now: a first call costs milliseconds."""
         for c in controllers:
             c.warm_up()
-        warm_up_loop_kernels()
+        warm_up_step_kernels()
         self.hw.warm_up()
 
     def _deactivate(self, activated: bool) -> None:

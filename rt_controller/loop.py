@@ -29,15 +29,10 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from rt_controller.cycle import CycleStep, FeedbackCounters, Phase, SafetyLimits, Stop, StopCondition, warm_up_step_kernels
+from rt_controller.cycle import CycleStep, FeedbackCounters, Phase, SafetyLimits, Stop, StopCondition
 from rt_controller.hardware.base import HardwareInterface
 
 POLICIES = ("skip", "catch_up")
-
-
-def warm_up_loop_kernels() -> None:
-    """The step's own kernels, once, before the first deadline."""
-    warm_up_step_kernels()
 
 
 class RecordStamp:

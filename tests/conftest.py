@@ -92,13 +92,13 @@ def numba_kernels_compiled():
     from edcal.runs import prepare_run
     from plant_emulator.plant import warm_up
     from rt_controller.hardware.base import JointScaling
-    from rt_controller.loop import warm_up_loop_kernels
+    from rt_controller.cycle import warm_up_step_kernels
 
     desc = load_description()
     warm_up(desc)
     for kind in ("pd", "dcal", "edcal"):
         prepare_run(kind, "nominal", 0.01, keep_records=False).controller.warm_up()
-    warm_up_loop_kernels()
+    warm_up_step_kernels()
     scaling = JointScaling.from_description(desc)
     scaling.to_wire(np.zeros(4), np.zeros(4, dtype=np.int64))
     scaling.to_joint(np.zeros(4, dtype=np.int64), np.zeros(4, dtype=np.int64), np.zeros(4), np.zeros(4))
