@@ -32,6 +32,7 @@ from drivers.uvcan import (
     UVCanFrameError,
 )
 from drivers.uvcan.channel_dir import ChannelDir
+from drivers.uvcan.ring import SUPPORTED as RING_SUPPORTED
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -126,6 +127,16 @@ class Peer:
                 self.proc.kill()
                 self.proc.wait(timeout=5)
         self.proc.stdout.close()
+
+
+@pytest.fixture(autouse=True, params=["shared-memory", "socket"])
+def data_path(request, monkeypatch) -> str:
+    """Every test runs with the frames in shared memory queues and with them on the sockets
+    (the peers started in subprocesses inherit the choice)."""
+    if request.param == "shared-memory" and not RING_SUPPORTED:
+        pytest.skip("shared memory queues need Linux on x86-64")
+    monkeypatch.setenv("UVCAN_SHARED_MEMORY", "1" if request.param == "shared-memory" else "0")
+    return request.param
 
 
 @pytest.fixture
@@ -380,10 +391,12 @@ def test_stale_endpoint_of_a_killed_process_is_removed_by_the_next_join(uvcan_ch
 # -- drops: a slow receiver never blocks a sender -------------------------------------------------
 
 
-def test_receiver_that_never_reads_drops_and_does_not_block_the_sender(uvcan_channel, peers):
+def test_receiver_that_never_reads_drops_and_does_not_block_the_sender(uvcan_channel, peers, data_path):
     sleeper = peers(channel=uvcan_channel)  # joined, but reads nothing until asked
     n = 3000
-    with open_bus(uvcan_channel) as sender, open_bus(uvcan_channel) as reader:
+    # a shared memory queue of the default size holds all 3000: a 4 KiB one holds about 290
+    depth = {"tx_queue_bytes": 4096} if data_path == "shared-memory" else {}
+    with open_bus(uvcan_channel, **depth) as sender, open_bus(uvcan_channel) as reader:
         got = 0
         for i in range(n):
             sender.send(can.Message(arbitration_id=0x181, is_extended_id=False, data=i.to_bytes(4, "little")))
@@ -527,8 +540,8 @@ def test_recv_timeout_returns_none(uvcan_channel):
 
 
 def test_a_frame_the_kernel_takes_in_part_keeps_the_stream_framed(uvcan_channel):
-    """The partial-write path: the rest of a frame is written before the next one."""
-    with open_bus(uvcan_channel) as a, open_bus(uvcan_channel) as b:
+    """The partial-write path of a socket: the rest of a frame is written before the next one."""
+    with open_bus(uvcan_channel) as a, open_bus(uvcan_channel, shared_memory=False) as b:
         a.send(can.Message(arbitration_id=0x1, is_extended_id=False))  # connects
         real_send = a._out_sends[0]
         calls = {"n": 0}

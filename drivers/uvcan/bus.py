@@ -21,6 +21,16 @@ per peer. Frames are delimited by their header (:mod:`drivers.uvcan.wire`). A sm
 is queued as one buffer, all or nothing; should the kernel ever accept only part of one,
 the rest is kept and written before anything else to that peer, so framing never breaks.
 
+Where the receiver asks for it (``shared_memory``, by default on Linux on x86-64,
+:data:`.ring.SUPPORTED`), a connection carries one memfd instead of the frames: the sender
+appends them to that shared memory queue
+(:mod:`drivers.uvcan.ring`), the same byte stream, and the receiver takes them without a
+system call on either side, which is most of what a frame costs between two processes. The
+socket stays for the end of file when a node dies and for a byte that wakes a receiver that
+sleeps in the kernel. The queue is as deep as the socket's buffer would be, and a full one
+drops the batch and counts it the same way. ``shared_memory=False`` keeps the frames on the
+sockets.
+
 This module is the node and its sending half: the outgoing connections, membership, and the
 counters. The receiving half (listener, incoming connections, the epoll set, parsing the
 stream) is :mod:`drivers.uvcan.receiver`.
@@ -46,12 +56,31 @@ from . import wire
 from .channel_dir import GENERATION_SLICE as _GEN_SLICE
 from .channel_dir import ChannelDir, ensure_base_dir, list_channels, remove_stale_channels, resolve_base_dir, validate_channel
 from .errors import UVCanClosedError, UVCanConfigError, UVCanFrameError
-from .receiver import Receiver, build_message
+from . import ring as _ring
+from .receiver import HELLO_MAPPED, HELLO_STREAM, Receiver, build_message
 
 _SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
 _SEQ_MASK = wire.SEQ_MASK
 _HEADER_PACK_INTO = wire.HEADER.pack_into
 _FLAG_FD = frame.FLAG_FD
+_FENCE = _ring.fence
+_PEEK_FLAGS = socket.MSG_PEEK | socket.MSG_DONTWAIT
+#: How often a sender looks whether the peers behind its shared memory queues still live [s]:
+#: a queue, unlike a socket, does not fail when its reader died.
+_LIVENESS_CHECK_S = 0.05
+
+
+#: Set to 0 to keep every node's frames on the sockets (1: shared memory, where supported).
+ENV_SHARED_MEMORY = "UVCAN_SHARED_MEMORY"
+
+
+def _shared_memory_default() -> bool:
+    value = os.environ.get(ENV_SHARED_MEMORY, "").strip()
+    if value == "":
+        return _ring.SUPPORTED
+    if value not in ("0", "1"):
+        raise UVCanConfigError(f"${ENV_SHARED_MEMORY} must be 0 or 1, not {value!r}")
+    return value == "1" and _ring.SUPPORTED
 
 
 @dataclass(frozen=True)
@@ -94,10 +123,17 @@ class UVCanBus(BusABC):
         to this long (like SO_BUSY_POLL): a frame that arrives meanwhile is taken without
         the scheduler's wake-up of a sleeping process, at the price of a busy core.
         Default 0 (sleep at once).
-    :param tx_queue_bytes: socket buffer of each connection to a peer, i.e. the depth of
-        the queue towards it (SO_SNDBUF: the kernel doubles it and caps it at
-        ``net.core.wmem_max``). Default: the kernel's (208 KiB, about 270 frames, like a
-        vcan socket's receive buffer); 1 MiB gives about 2,700 where wmem_max allows.
+    :param tx_queue_bytes: the depth of the queue towards each peer. On a shared memory
+        queue, its size (rounded up to a power of two; default 256 KiB, about 14,000
+        classic frames). On a socket, its buffer (SO_SNDBUF: the kernel doubles it and caps
+        it at ``net.core.wmem_max``; default the kernel's, 208 KiB, about 270 frames, like a
+        vcan socket's receive buffer; 1 MiB gives about 2,700 where wmem_max allows).
+    :param shared_memory: take the frames sent to this node from shared memory queues, one
+        per sender (default: where :data:`drivers.uvcan.ring.SUPPORTED`, unless
+        ``$UVCAN_SHARED_MEMORY`` is ``0``). The node asks for it in its endpoint's name and
+        its senders follow, so nodes of either kind share a channel. A queue is read with no
+        system call, so it pays where the receiver polls or spins; a node that sleeps in the
+        kernel for each frame is woken sooner by the frame on its socket (False).
     :param kwargs: other python-can options (``bitrate``, ``data_bitrate``, ...) are
         accepted and ignored: a virtual channel has no bit timing.
 
@@ -118,6 +154,7 @@ class UVCanBus(BusABC):
         uvcan_dir: Optional[str | os.PathLike] = None,
         busy_poll_us: float = 0.0,
         tx_queue_bytes: Optional[int] = None,
+        shared_memory: Optional[bool] = None,
         **kwargs: object,
     ):
         self.channel = validate_channel(channel)
@@ -128,6 +165,16 @@ class UVCanBus(BusABC):
                 f"tx_queue_bytes must be a whole number of bytes from 4096 to 2**30, not {tx_queue_bytes!r}"
             )
         self._tx_queue_bytes = tx_queue_bytes
+        if shared_memory is None:
+            shared_memory = _shared_memory_default()
+        elif not isinstance(shared_memory, bool):
+            raise UVCanConfigError(f"shared_memory must be True or False, not {shared_memory!r}")
+        elif shared_memory and not _ring.SUPPORTED:
+            raise UVCanConfigError(
+                "shared_memory=True needs Linux on x86-64 (the queue relies on its memory order); "
+                "leave it out, or pass shared_memory=False, to send over the sockets")
+        self._shared_memory = shared_memory
+        self._ring_capacity = _ring.capacity_for(tx_queue_bytes)
         try:
             busy = float(busy_poll_us)
         except (TypeError, ValueError):
@@ -152,10 +199,16 @@ class UVCanBus(BusABC):
         # Own echoes lost: counted by senders, apart from the receiver's rx_dropped which
         # only the receiving thread updates, so no count is lost to a thread switch.
         self._echo_dropped = 0
-        # Outgoing connections by peer name, and the parallel lists the hot path walks.
+        # Outgoing connections by peer name, and the parallel lists the hot path walks: the
+        # peers reached over their socket, and those reached through a shared memory queue.
         self._out: dict[str, socket.socket] = {}
+        self._rings: dict[str, _ring.RingWriter] = {}
         self._out_names: list[str] = []
         self._out_sends: list = []
+        self._ring_names: list[str] = []
+        self._ring_list: list = []
+        self._ring_wakes: list = []
+        self._next_liveness_check = 0.0
         # Unsent rest of a frame the kernel took only in part, by peer name ("" = own echo).
         self._tails: dict[str, bytes] = {}
         self._rx: Receiver | None = None
@@ -179,7 +232,7 @@ class UVCanBus(BusABC):
                     self._loop_w.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, tx_queue_bytes)
                 self._loop_send = self._loop_w.send
                 self._rx.add_echo(loop_r)
-            self._name = self._dir.new_endpoint_name()
+            self._name = self._dir.new_endpoint_name(mapped=self._shared_memory)
             self._rx.listen(self._dir.create_listener(self._name))
             # Published and listening before the bump: a sender that sees the new
             # generation finds this node and connects, so nothing sent after this
@@ -206,32 +259,78 @@ class UVCanBus(BusABC):
         present = set(directory.endpoint_names())
         present.discard(self._name)
         for name in [n for n in self._out if n not in present]:
-            self._out.pop(name).close()
+            self._close_peer(name)
         for name in present:
             if name not in self._out:
-                sock = directory.connect(name, self._tx_queue_bytes)
-                if sock is not None:
-                    self._out[name] = sock
+                self._connect(name)
         self._rebuild_out()
 
+    def _connect(self, name: str) -> None:
+        """Connect to peer ``name`` and say how the frames will come (the hello of
+        :mod:`.receiver`: through a shared memory queue when the peer asks for one and this
+        machine has them); a peer that is gone, or goes meanwhile, is skipped."""
+        mapped = _ring.SUPPORTED and self._dir.wants_mapped(name)
+        sock = self._dir.connect(name, None if mapped else self._tx_queue_bytes)
+        if sock is None:
+            return
+        writer = None
+        try:
+            if mapped:
+                writer = _ring.RingWriter(self._ring_capacity)
+                socket.send_fds(sock, [HELLO_MAPPED], [writer.fd], _SEND_FLAGS)
+                writer.close_fd()
+            else:
+                sock.send(HELLO_STREAM, _SEND_FLAGS)
+        except OSError:
+            sock.close()
+            if writer is not None:
+                writer.close()
+            return
+        self._out[name] = sock
+        if writer is not None:
+            self._rings[name] = writer
+
+    def _close_peer(self, name: str) -> None:
+        self._out.pop(name).close()
+        writer = self._rings.pop(name, None)
+        if writer is not None:
+            writer.close()
+
     def _rebuild_out(self) -> None:
-        self._out_names = list(self._out)
+        self._out_names = [name for name in self._out if name not in self._rings]
         self._out_sends = [self._out[name].send for name in self._out_names]
+        self._ring_names = list(self._rings)
+        self._ring_list = [self._rings[name] for name in self._ring_names]
+        self._ring_wakes = [self._out[name].send for name in self._ring_names]
         for name in [n for n in self._tails if n and n not in self._out]:
             del self._tails[name]
 
-    def _drop_peers(self, indices: list[int]) -> None:
+    def _drop_peers(self, names: list[str]) -> None:
         """Peers whose connection broke (they died or left): close, and clean up if stale."""
-        for i in indices:
-            name = self._out_names[i]
-            self._out.pop(name).close()
+        for name in names:
+            self._close_peer(name)
             self._tails.pop(name, None)
             # A refused reconnect removes the stale endpoint of a killed node; a node
             # that is still there (it only dropped this connection) gets a new one.
-            sock = self._dir.connect(name, self._tx_queue_bytes)
-            if sock is not None:
-                self._out[name] = sock
+            self._connect(name)
         self._rebuild_out()
+
+    def _check_ring_peers(self) -> None:
+        """Drop the shared memory peers that died (lock held)."""
+        self._next_liveness_check = time.monotonic() + _LIVENESS_CHECK_S
+        gone = [self._ring_names[i] for i in range(len(self._ring_list)) if self._peer_gone(i)]
+        if gone:
+            self._drop_peers(gone)
+
+    def _peer_gone(self, i: int) -> bool:
+        """Whether the peer behind shared memory queue ``i`` closed its end (it never writes
+        on that socket: a read finds nothing while it lives, the end of file once it died)."""
+        try:
+            return self._out[self._ring_names[i]].recv(1, _PEEK_FLAGS) == b""
+        except BlockingIOError:
+            return False
+        except OSError:
+            return True
 
     # -- sending ---------------------------------------------------------------------------
 
@@ -335,11 +434,40 @@ class UVCanBus(BusABC):
         """Write ``count`` whole frames to every peer and the own echo queue (lock held)."""
         if self._gen_map[_GEN_SLICE] != self._gen_seen:
             self._rescan()
+        broken = None
+        rings = self._ring_list
+        if rings:
+            if time.monotonic() >= self._next_liveness_check:
+                self._check_ring_peers()
+                rings = self._ring_list
+            i = 0
+            for writer in rings:
+                if not writer.write(frame):
+                    if self._peer_gone(i):
+                        if broken is None:
+                            broken = []
+                        broken.append(self._ring_names[i])
+                    else:
+                        self._tx_dropped += count
+                i += 1
+            # between publishing the frames and looking whether a receiver sleeps (ring.py)
+            _FENCE()
+            i = 0
+            for writer in rings:
+                if writer.receiver_sleeping():
+                    try:
+                        self._ring_wakes[i](b"\0", _SEND_FLAGS)
+                    except BlockingIOError:
+                        pass  # wake-up bytes it has not read yet: it will wake anyway
+                    except OSError:
+                        if broken is None:
+                            broken = []
+                        broken.append(self._ring_names[i])
+                i += 1
         if self._tails:
-            self._broadcast_with_tails(frame, count)
+            self._broadcast_with_tails(frame, count, broken)
             return
         size = len(frame)
-        broken = None
         i = 0
         for send in self._out_sends:
             try:
@@ -352,7 +480,7 @@ class UVCanBus(BusABC):
                 # EPIPE / ECONNRESET: the peer is gone.
                 if broken is None:
                     broken = []
-                broken.append(i)
+                broken.append(self._out_names[i])
             i += 1
         if self._loop_send is not None:
             self._echo(frame, count)
@@ -360,15 +488,15 @@ class UVCanBus(BusABC):
         if broken is not None:
             self._drop_peers(broken)
 
-    def _broadcast_with_tails(self, frame: bytes, count: int) -> None:
-        """The slow path: some peer still owes the rest of a partly written frame."""
-        broken = []
+    def _broadcast_with_tails(self, frame: bytes, count: int, broken: list[str] | None) -> None:
+        """The slow path: some socket peer still owes the rest of a partly written frame."""
+        broken = broken or []
         for i, name in enumerate(self._out_names):
             result = self._write(self._out_sends[i], name, frame)
             if result == 1:
                 self._tx_dropped += count
             elif result == 2:
-                broken.append(i)
+                broken.append(name)
         if self._loop_send is not None:
             self._echo(frame, count)
         self._tx_frames += count
@@ -480,16 +608,18 @@ class UVCanBus(BusABC):
             with self._lock:
                 if self._gen_map[_GEN_SLICE] != self._gen_seen:
                     self._rescan()
+                self._check_ring_peers()
         return UVCanStats(
             tx_frames=self._tx_frames,
             rx_frames=self._rx.rx_frames,
             tx_dropped=self._tx_dropped,
             rx_dropped=self._rx.rx_dropped + self._echo_dropped,
-            peers=len(self._out_sends),
+            peers=len(self._out),
         )
 
     def tx_backlog(self) -> dict[str, int]:
-        """Per peer endpoint name: kernel memory (bytes) of frames written but not yet read.
+        """Per peer endpoint name: bytes of frames written but not yet read (in its shared
+        memory queue, or the kernel memory of its socket's).
 
         0 everywhere means every peer has read all this node sent; a growing value marks a
         slow or stopped peer before it starts dropping.
@@ -499,7 +629,12 @@ class UVCanBus(BusABC):
         with self._lock:
             if self._gen_map[_GEN_SLICE] != self._gen_seen:
                 self._rescan()
+            self._check_ring_peers()
             for name, sock in self._out.items():
+                writer = self._rings.get(name)
+                if writer is not None:
+                    out[name] = writer.backlog()
+                    continue
                 raw = fcntl.ioctl(sock.fileno(), termios.TIOCOUTQ, b"\0\0\0\0")
                 out[name] = int.from_bytes(raw, sys.byteorder, signed=True)
         return out
@@ -529,6 +664,12 @@ class UVCanBus(BusABC):
             for sock in [self._loop_w, *self._out.values()]:
                 if sock is not None:
                     sock.close()
+            for writer in self._rings.values():
+                writer.close()
+            self._rings.clear()
+            self._ring_list = []
+            self._ring_wakes = []
+            self._ring_names = []
             self._out.clear()
             self._tails.clear()
             self._out_sends = []

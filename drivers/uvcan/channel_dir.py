@@ -5,7 +5,8 @@ Layout under the endpoint directory (``uvcan_dir=`` bus option, else ``$UVCAN_DI
 
     <dir>/<channel>/generation      16 bytes, mmap'd by every node: magic, then a u64
                                     membership generation, bumped on every join and leave
-    <dir>/<channel>/<pid>-<tag>.ep  one listening AF_UNIX SOCK_STREAM socket per node
+    <dir>/<channel>/<pid>-<tag>.ep  one listening AF_UNIX SOCK_STREAM socket per node; a tag
+                                    ending in ``m`` asks its senders for shared memory queues
     <dir>/<channel>/.<pid>-<tag>.tmp  a node being set up (bound, not yet listening)
 
 A node binds under a hidden temporary name, listens, and only then renames the socket to
@@ -34,10 +35,11 @@ from .errors import UVCanConfigError
 ENV_DIR = "UVCAN_DIR"
 GENERATION_FILE = "generation"
 ENDPOINT_SUFFIX = ".ep"
+MAPPED_SUFFIX = "m" + ENDPOINT_SUFFIX
 TEMP_SUFFIX = ".tmp"
 #: Changes whenever the wire format or this layout changes; nodes of different versions
 #: on one channel would misread each other's frames.
-MAGIC = b"UVCAN\x00\x01\x00"
+MAGIC = b"UVCAN\x00\x02\x00"
 _GEN = struct.Struct("<Q")
 _GEN_OFFSET = len(MAGIC)
 _GEN_FILE_SIZE = _GEN_OFFSET + _GEN.size
@@ -247,8 +249,15 @@ class ChannelDir:
         return f"/proc/self/fd/{self._dir_fd}/{name}"
 
     @staticmethod
-    def new_endpoint_name() -> str:
-        return f"{os.getpid()}-{secrets.token_hex(6)}{ENDPOINT_SUFFIX}"
+    def new_endpoint_name(mapped: bool = False) -> str:
+        """A fresh endpoint name; ``mapped``: this node takes its frames from shared memory
+        queues (the tag is hex digits, so the ``m`` after them cannot be part of it)."""
+        return f"{os.getpid()}-{secrets.token_hex(6)}{'m' if mapped else ''}{ENDPOINT_SUFFIX}"
+
+    @staticmethod
+    def wants_mapped(name: str) -> bool:
+        """Whether the node of endpoint ``name`` takes its frames from shared memory queues."""
+        return name.endswith(MAPPED_SUFFIX)
 
     def create_listener(self, name: str, backlog: int = 256) -> socket.socket:
         """Bind and listen under a temporary name, then publish the socket as ``name``."""

@@ -10,6 +10,13 @@ Notifier) never sleep on frames that were already read. The eventfd is kept so o
 fd was handed out (:meth:`Receiver.fileno`): a node only read through ``recv``/``recv_raw``
 (the cyclic loops) makes no system call for it, where a burst of a cycle's frames would cost
 two (set on the first frame, clear on the last).
+
+A connection starts with the sender's hello (one byte): ``S``, the frames follow on the
+socket; or ``M`` with a memfd, the frames come through that shared memory queue
+(:mod:`.ring`) and the socket carries only wake-up bytes and, when the sender dies, the end
+of file. The queues are read before anything else, without a system call while frames wait;
+a receive about to sleep marks them so their senders wake it (see :mod:`.ring`). Once
+``fileno()`` was handed out they stay marked, so a select/asyncio user wakes for every frame.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ from can import Message
 from .. import frame
 from . import wire
 from .errors import UVCanClosedError
+from .ring import RingError, RingReader, fence
 
 _HEADER_SIZE = wire.HEADER_SIZE
 _HEADER_UNPACK = wire.HEADER.unpack_from
@@ -37,20 +45,34 @@ _FLAG_BITS = frame.FLAG_BITS
 _EPOLLIN = select.EPOLLIN
 #: One read takes up to this much of a connection's queue (about 3,600 classic frames).
 _RX_CHUNK = 65536
+#: The connection's first byte: frames follow on the socket, or in the queue of the fd it carries.
+HELLO_STREAM = b"S"
+HELLO_MAPPED = b"M"
+#: A sleeping receive looks at its shared queues at least this often [s]: a wake-up that could
+#: only be lost to a memory model the queue does not support costs this much, not the timeout.
+_RING_RECHECK_S = 0.01
+#: A receive that finds its shared queues empty asks the kernel about its sockets (joins,
+#: ends, hellos) at most this often [s], while every connection is a queue: that question is
+#: a system call, and the queues are read on every call.
+_SOCKET_CHECK_S = 20e-6
 
 
 class _Incoming:
     """One connection a frame stream arrives on, and what was left of its last read."""
 
-    __slots__ = ("sock", "recv_into", "last_seq", "partial", "is_rx")
+    __slots__ = ("sock", "recv_into", "last_seq", "partial", "is_rx", "hello", "ring")
 
-    def __init__(self, sock: socket.socket, is_rx: bool = True):
+    def __init__(self, sock: socket.socket, is_rx: bool = True, hello: bool = False):
         self.sock = sock
         self.recv_into = sock.recv_into
         self.last_seq = -1
         self.partial = b""
         #: False for the own-echo connection (python-can's is_rx=False, no gap counting).
         self.is_rx = is_rx
+        #: The sender's hello has not been read yet (a connection accepted from a peer).
+        self.hello = hello
+        #: The shared memory queue the frames come through (None: they come on the socket).
+        self.ring: RingReader | None = None
 
 
 class Receiver:
@@ -74,6 +96,9 @@ class Receiver:
         self.rx_frames = 0
         self.rx_dropped = 0
         self._incoming: dict[int, _Incoming] = {}
+        #: The incoming connections whose frames come through a shared memory queue.
+        self._mapped: list[_Incoming] = []
+        self._next_socket_check = 0.0
         self._pending: collections.deque = collections.deque()
         self._rxbuf = bytearray(_RX_CHUNK)
         self._wake_set = False
@@ -108,6 +133,8 @@ class Receiver:
             return -1
         if not self._fd_watched:
             self._fd_watched = True
+            for incoming in self._mapped:
+                incoming.ring.set_sleeping(True)
             if self._pending and not self._wake_set:
                 self._set_wake()
         return self._epoll.fileno()
@@ -158,14 +185,24 @@ class Receiver:
             self.receiving = False
 
     def _fill_now(self, timeout: Optional[float]) -> None:
+        if self._mapped:
+            if self._read_mapped():
+                return
+            if timeout is not None and timeout <= 0.0 and not self._sockets_due():
+                return
         try:
             events = self._wait(timeout)
         except (ValueError, OSError):
             if self.closed:
                 raise UVCanClosedError(f"{self.label} was shut down while receiving") from None
             raise
-        if not events:
-            return
+        if events:
+            self._handle(events)
+        if self._mapped:
+            self._read_mapped()
+
+    def _handle(self, events: list) -> None:
+        """Read the connections epoll found ready: frames, hellos, wake-up bytes, ends."""
         rxbuf = self._rxbuf
         incoming_map = self._incoming
         stamp = None
@@ -177,6 +214,9 @@ class Receiver:
                     # A new peer may have written before we accepted: read it now too.
                     fds.extend(self._accept())
                 continue
+            if incoming.hello:
+                self._read_hello(incoming)
+                continue
             try:
                 n = incoming.recv_into(rxbuf)
             except BlockingIOError:
@@ -184,30 +224,144 @@ class Receiver:
             except OSError:
                 n = 0
             if n == 0:
+                if incoming.ring is not None:
+                    self._read_ring(incoming, time.time())  # what the sender wrote before it left
                 self._close_incoming(fd)
                 continue
+            if incoming.ring is not None:
+                continue  # wake-up bytes: the frames are in the queue
             if stamp is None:
                 stamp = time.time()
             self._parse(incoming, rxbuf, n, stamp)
 
+    def _read_hello(self, incoming: _Incoming) -> None:
+        """The first byte of an accepted connection: how its frames will come."""
+        fd = incoming.sock.fileno()
+        try:
+            data, fds, _flags, _addr = socket.recv_fds(incoming.sock, _RX_CHUNK, 1)
+        except BlockingIOError:
+            return
+        except OSError:
+            data, fds = b"", []
+        ring = None
+        try:
+            kind = data[:1]
+            if kind == HELLO_MAPPED and len(fds) == 1 and len(data) == 1:
+                try:
+                    ring = RingReader(fds[0])
+                except (RingError, OSError, ValueError):
+                    ring = None
+            if ring is None and kind != HELLO_STREAM:
+                self._close_incoming(fd)  # the peer left before its hello, or is no uvcan node
+                return
+        finally:
+            for passed in fds:
+                os.close(passed)
+        incoming.hello = False
+        if ring is not None:
+            incoming.ring = ring
+            ring.set_sleeping(self._fd_watched)
+            self._mapped.append(incoming)
+            return
+        rest = len(data) - 1
+        if rest:
+            self._rxbuf[:rest] = data[1:]
+            self._parse(incoming, self._rxbuf, rest, time.time())
+
+    def _read_mapped(self) -> bool:
+        """Take what every shared queue holds; whether any frame was queued."""
+        before = len(self._pending)
+        stamp = None
+        for incoming in self._mapped:
+            if incoming.ring.ready():
+                if stamp is None:
+                    stamp = time.time()
+                self._read_ring(incoming, stamp)
+        return len(self._pending) > before
+
+    def _read_ring(self, incoming: _Incoming, stamp: float) -> None:
+        ring = incoming.ring
+        rxbuf = self._rxbuf
+        try:
+            while True:
+                n = ring.read_into(rxbuf)
+                if not n:
+                    return
+                self._parse(incoming, rxbuf, n, stamp)
+                if incoming.ring is None:
+                    return  # the stream was cut off as corrupt
+        except RingError:
+            self._close_incoming(incoming.sock.fileno())
+
+    def _sockets_due(self) -> bool:
+        """Whether a poll that found the queues empty should ask the kernel about the sockets:
+        always while frames may come on one (a stream connection, the own echo, a hello not
+        read yet), else every :data:`_SOCKET_CHECK_S`."""
+        if len(self._incoming) > len(self._mapped):
+            return True
+        now = time.monotonic()
+        if now < self._next_socket_check:
+            return False
+        self._next_socket_check = now + _SOCKET_CHECK_S
+        return True
+
+    def _mapped_ready(self) -> bool:
+        for incoming in self._mapped:
+            if incoming.ring.ready():
+                return True
+        return False
+
     def _wait(self, timeout: Optional[float]) -> list:
-        """epoll events within ``timeout`` (spinning first for up to ``busy_poll_us``)."""
+        """epoll events within ``timeout`` (spinning first for up to ``busy_poll_us``); returns
+        early, with no events, when a shared queue has frames."""
         poll = self._epoll.poll
         if timeout is not None and timeout <= 0.0:
             return poll(0)
-        if not self._busy_poll_s:
-            return poll(-1 if timeout is None else timeout)
-        events = poll(0)
-        if events:
-            return events
-        start = now = time.monotonic()
-        spin = self._busy_poll_s if timeout is None else min(self._busy_poll_s, timeout)
-        while now - start < spin:
+        mapped = self._mapped
+        if self._busy_poll_s:
             events = poll(0)
             if events:
                 return events
-            now = time.monotonic()
-        return poll(-1 if timeout is None else max(0.0, timeout - (now - start)))
+            start = now = time.monotonic()
+            spin = self._busy_poll_s if timeout is None else min(self._busy_poll_s, timeout)
+            while now - start < spin:
+                if mapped:
+                    if self._mapped_ready():
+                        return []
+                    if not self._sockets_due():
+                        now = time.monotonic()
+                        continue
+                events = poll(0)
+                if events:
+                    return events
+                now = time.monotonic()
+            if timeout is not None:
+                timeout = max(0.0, timeout - (now - start))
+        if not mapped:
+            return poll(-1 if timeout is None else timeout)
+        return self._sleep_mapped(timeout)
+
+    def _sleep_mapped(self, timeout: Optional[float]) -> list:
+        """Sleep in epoll with the shared queues marked, so their senders wake this node."""
+        mapped = self._mapped
+        for incoming in mapped:
+            incoming.ring.set_sleeping(True)
+        try:
+            fence()
+            deadline = None if timeout is None else time.monotonic() + timeout
+            poll = self._epoll.poll
+            while True:
+                if self._mapped_ready():
+                    return []
+                wait = _RING_RECHECK_S if deadline is None else min(_RING_RECHECK_S, deadline - time.monotonic())
+                events = poll(max(0.0, wait))
+                if events or (deadline is not None and time.monotonic() >= deadline):
+                    return events
+        finally:
+            if not self._fd_watched:
+                for incoming in mapped:
+                    if incoming.ring is not None:
+                        incoming.ring.set_sleeping(False)
 
     def _parse(self, incoming: _Incoming, buf, n: int, stamp: float) -> None:
         """Queue the whole frames in ``buf[:n]``; keep an incomplete last one for later."""
@@ -278,7 +432,7 @@ class Receiver:
                 return accepted
             conn.setblocking(False)
             fd = conn.fileno()
-            self._incoming[fd] = _Incoming(conn)
+            self._incoming[fd] = _Incoming(conn, hello=True)
             self._epoll.register(fd, _EPOLLIN)
             accepted.append(fd)
 
@@ -290,6 +444,10 @@ class Receiver:
             except OSError:
                 pass
             incoming.sock.close()
+            if incoming.ring is not None:
+                self._mapped.remove(incoming)
+                incoming.ring.close()
+                incoming.ring = None
 
     def close(self) -> None:
         """Close every incoming connection, the listener, the eventfd and the epoll set.
@@ -307,6 +465,10 @@ class Receiver:
         for sock in socks:
             if sock is not None:
                 sock.close()
+        for incoming in self._mapped:
+            incoming.ring.close()
+            incoming.ring = None
+        self._mapped.clear()
         self._incoming.clear()
         self._pending.clear()
         self._listener = None

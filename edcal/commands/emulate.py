@@ -168,6 +168,10 @@ def run(args: argparse.Namespace) -> int:
     bus_kwargs = bus_options(args)
     if args.interface == "socketcan":
         bus_kwargs.setdefault("fd", True)
+    if args.interface == "uvcan" and options.busy_poll_s == 0.0:
+        # an emulator that sleeps in the kernel for each frame is woken sooner by a frame on its
+        # socket than by a frame in a shared memory queue and the byte that wakes it
+        bus_kwargs.setdefault("shared_memory", False)
     setup = build(options, lambda: open_bus(args.interface, args.channel, **bus_kwargs))
     emulator, bus, plan, timing = setup.emulator, setup.bus, setup.plan, setup.timing
     node_ids = list(options.node_ids)
