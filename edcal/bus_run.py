@@ -162,7 +162,9 @@ def _run_life(run, connection: BusConnection, buses: list, opts: LifecycleOption
         if commit is not None:
             commit(due, ri)
         if progress is not None and due % every == 0:
-            progress(min(due, n_total), n_total)
+            # the count runs over the idle warm-up and the approach as well, so the total does
+            total = life.cycles_planned or n_total
+            progress(min(due, total), total)
 
     life = RunLifecycle(hw, run.controller, opts, on_cycle=on_cycle)
     if stop_holder is not None:

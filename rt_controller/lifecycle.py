@@ -162,6 +162,9 @@ class RunLifecycle:
         self.loop = ControlLoop(hw, self.rate_hz, realtime=options.realtime, policy=options.overrun_policy,
                                 limits=options.limits(), on_cycle=on_cycle, warn=warn)
         self.report = LifecycleReport()
+        #: Cycles a tracking run counts before its ramp (idle warm-up, approach, trajectory), known
+        #: once the approach is planned: the total of a progress display. None before.
+        self.cycles_planned: int | None = None
         self._stop_reason: str | None = None
         self._activated = False
         self._starting = False  # a signal now interrupts the start-up (see _on_signal)
@@ -308,6 +311,9 @@ class RunLifecycle:
         ctrl = self.controller
         q, _ = self._slow_read()  # one cycle with the drives disabled: where does the robot stand?
         approach = self._plan_approach(q.copy())
+        # the cycles the run will count before its ramp: the idle warm-up, the approach, the track
+        self.cycles_planned = ((int(round(o.idle_warmup_s * self.rate_hz)) if o.realtime and o.idle_warmup_s > 0 else 0)
+                               + (approach.trajectory.n_samples if approach is not None else 0) + ctrl.trajectory.n_samples)
         self._warm_up(ctrl, *([approach] if approach is not None else []))
         if o.realtime and o.idle_warmup_s > 0:
             self._idle_warmup()

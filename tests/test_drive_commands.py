@@ -18,6 +18,28 @@ def test_emulate_without_lockstep_runs_in_real_time(capsys, tmp_path):
     assert set(report["timing"]) == {"sync_interval", "feedback", "processing", "bookkeeping", "plant", "own"}
 
 
+@pytest.mark.parametrize("busy_poll_us,mapped", [("0", False), ("-1", True)], ids=["waits-in-the-kernel", "spins"])
+def test_an_emulator_that_waits_in_the_kernel_takes_its_frames_on_the_socket(uvcan_channel, uvcan_dir, tmp_path,
+                                                                             monkeypatch, busy_poll_us, mapped):
+    """uvcan's shared memory queues pay for a receiver that polls; one that sleeps for each frame
+    is woken sooner by the frame on its socket, so the emulator asks for that when it sleeps."""
+    from drivers.uvcan import ring
+    from drivers.uvcan.bus import UVCanBus
+
+    names = []
+    real_init = UVCanBus.__init__
+
+    def spy(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        names.append(self.endpoint_path.name)
+
+    monkeypatch.setattr(UVCanBus, "__init__", spy)
+    assert main(["emulate", "--interface", "uvcan", "--channel", uvcan_channel, "--plant", "bench", "--duration", "0.05",
+                 "--busy-poll-us", busy_poll_us, "--quiet", "--json", str(tmp_path / "r.json")]) == 0
+    assert len(names) == 1
+    assert names[0].endswith("m.ep") == (mapped and ring.SUPPORTED)
+
+
 @pytest.mark.parametrize("argv,needle", [
     (["emulate", "--interface", "virtual", "--channel", "x", "--lockstep", "--plant", "bench",
       "--cycle-period-us", "0"], "--cycle-period-us"),

@@ -93,6 +93,8 @@ def test_the_robot_is_moved_smoothly_to_the_start_when_it_stands_elsewhere():
     assert run.controller.results()["max_pose_error_m"] < 1e-3
     # the approach's cycles do not count in the criteria
     assert run.controller.results()["cycles"] == 5000
+    # a progress display counts them: its total is every cycle before the ramp
+    assert life.cycles_planned == rep.phases["approach"] + rep.phases["track"]
 
 
 def test_a_stop_request_holds_where_the_trajectory_is_and_ramps_down():
@@ -328,9 +330,11 @@ def test_the_idle_warm_up_publishes_its_rows_before_the_runs_and_numbers_them_fi
 
     options = LifecycleOptions(realtime=True, handle_signals=False, ramp_s=0.01, idle_warmup_s=0.01,
                                max_missing_feedback=10**6, idle_gate=False)
-    rep = RunLifecycle(hw, run.controller, options, on_cycle=on_cycle).run()
+    life = RunLifecycle(hw, run.controller, options, on_cycle=on_cycle)
+    rep = life.run()
     n_idle = rep.phases["idle"]
     assert 0 < n_idle <= 100 and rep.phases["track"] > 0  # a late cycle of this host is skipped, not run
+    assert life.cycles_planned == 100 + 200  # what a progress display counts to: warm-up and track
     dues = [s[0] for s in seen]
     assert dues == sorted(dues) and len(set(dues)) == len(dues)  # grows, never repeats
     assert all(due == cycle for due, cycle, *_ in seen)  # the row says the cycle it was published as

@@ -246,7 +246,7 @@ class Receiver:
         ring = None
         try:
             kind = data[:1]
-            if kind == HELLO_MAPPED and len(fds) == 1 and len(data) == 1:
+            if kind == HELLO_MAPPED and len(fds) == 1:  # any bytes after it are wake-ups
                 try:
                     ring = RingReader(fds[0])
                 except (RingError, OSError, ValueError):

@@ -49,6 +49,7 @@ DEFAULT_CAPACITY = 1 << 18
 _HEAD, _TAIL, _SLEEPING = 8, 16, 24
 
 _barrier = threading.Lock()
+_POPULATE = getattr(mmap, "MAP_POPULATE", 0)
 
 
 def fence() -> None:
@@ -75,7 +76,9 @@ class _Mapped:
     def __init__(self, fd: int, capacity: int):
         self.capacity = capacity
         self.mask = capacity - 1
-        self._map = mmap.mmap(fd, DATA_OFFSET + capacity, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+        # every page mapped now: a first touch of a fresh page is a fault, which would otherwise
+        # land on the frames' path on each page of the queue's first lap
+        self._map = mmap.mmap(fd, DATA_OFFSET + capacity, mmap.MAP_SHARED | _POPULATE, mmap.PROT_READ | mmap.PROT_WRITE)
         whole = memoryview(self._map)
         self.words = whole[:DATA_OFFSET].cast("Q")
         self.data = whole[DATA_OFFSET:]
