@@ -27,9 +27,8 @@ appends them to that shared memory queue
 (:mod:`drivers.uvcan.ring`), the same byte stream, and the receiver takes them without a
 system call on either side, which is most of what a frame costs between two processes. The
 socket stays for the end of file when a node dies and for a byte that wakes a receiver that
-sleeps in the kernel. The queue is as deep as the socket's buffer would be, and a full one
-drops the batch and counts it the same way. ``shared_memory=False`` keeps the frames on the
-sockets.
+sleeps in the kernel. A full queue drops the batch and counts it as a full socket does.
+``shared_memory=False`` keeps the frames on the sockets.
 
 This module is the node and its sending half: the outgoing connections, membership, and the
 counters. The receiving half (listener, incoming connections, the epoll set, parsing the
