@@ -266,13 +266,17 @@ class RunLifecycle:
         self.report.approach_s = duration
         return Controller(pd, desc, traj, records=ctrl.records)
 
-    def _idle_warmup(self) -> None:
+    def _idle_cycles(self) -> int | None:
+        """The cycles of the idle warm-up this run has (real time only), or None without one."""
+        o = self.options
+        return int(round(o.idle_warmup_s * self.rate_hz)) if o.realtime and o.idle_warmup_s > 0 else None
+
+    def _idle_warmup(self, n: int) -> None:
         """Run the cycle at the real rate with the drives disabled and a zero command.
 
         Its telemetry rows go out as the run's will (phase ``idle``, the cycles numbered
         before the run's), so what the gate judges carries the telemetry's load too."""
         hw = self.hw
-        n = int(round(self.options.idle_warmup_s * self.rate_hz))
         zero = ZeroCommand(self.controller, self.report.start_pose, self.rate_hz)
         zero.warm_up()
         hw.enter_cyclic(self._cyclic_deadline_s)
@@ -311,12 +315,13 @@ class RunLifecycle:
         ctrl = self.controller
         q, _ = self._slow_read()  # one cycle with the drives disabled: where does the robot stand?
         approach = self._plan_approach(q.copy())
+        n_idle = self._idle_cycles()
         # the cycles the run will count before its ramp: the idle warm-up, the approach, the track
-        self.cycles_planned = ((int(round(o.idle_warmup_s * self.rate_hz)) if o.realtime and o.idle_warmup_s > 0 else 0)
-                               + (approach.trajectory.n_samples if approach is not None else 0) + ctrl.trajectory.n_samples)
+        self.cycles_planned = ((n_idle or 0) + (approach.trajectory.n_samples if approach is not None else 0)
+                               + ctrl.trajectory.n_samples)
         self._warm_up(ctrl, *([approach] if approach is not None else []))
-        if o.realtime and o.idle_warmup_s > 0:
-            self._idle_warmup()
+        if n_idle is not None:
+            self._idle_warmup(n_idle)
         t = time.perf_counter()
         hw.activate()
         self._activated = True
