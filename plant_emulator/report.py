@@ -10,7 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from array import array
 from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from numba import njit
 
 from plant_emulator.drive import NodeReport
 
@@ -19,52 +23,96 @@ WORKSPACE_WARNING = ("the mechanism left its reachable workspace: the plant stop
                      "the encoders hold their last values")
 
 
+@njit(cache=True)
+def _bin(fine, coarse, stats, us):
+    """One duration ``us`` [us] into a histogram's bins; ``stats``: count, overflow, sum, max."""
+    if us < 2000.0:
+        fine[int(us * 4.0) if us > 0.0 else 0] += 1  # <= 0 (clocks read out of order): first bin
+    elif us < 200000.0:
+        coarse[int((us - 2000.0) * 0.04)] += 1
+    else:
+        stats[1] += 1.0
+    stats[0] += 1.0
+    stats[2] += us
+    if us > stats[3]:
+        stats[3] = us
+
+
+@njit(cache=True)
+def _bin_syncs(rows, n, last, fine, coarse, stats):
+    """The first ``n`` SYNCs of ``rows`` (arrival, fed, done, plant [s] each) into the six
+    histograms of :class:`SyncTiming` (rows of ``fine``, ``coarse``, ``stats`` in
+    :attr:`SyncTiming.NAMES` order); ``last``: the arrival before them (NaN: none). Returns
+    the last arrival."""
+    for i in range(n):
+        arrival = rows[i, 0]
+        fed = rows[i, 1]
+        done = rows[i, 2]
+        plant = rows[i, 3]
+        if last == last:
+            _bin(fine[0], coarse[0], stats[0], (arrival - last) * 1e6)
+        last = arrival
+        _bin(fine[1], coarse[1], stats[1], (fed - arrival) * 1e6)
+        _bin(fine[2], coarse[2], stats[2], (done - arrival) * 1e6)
+        _bin(fine[3], coarse[3], stats[3], (done - fed) * 1e6)
+        _bin(fine[4], coarse[4], stats[4], plant * 1e6)
+        _bin(fine[5], coarse[5], stats[5], (done - arrival - plant) * 1e6)
+    return last
+
+
 class LatencyHistogram:
     """Durations in bins (0.25 us up to 2 ms, 25 us up to 200 ms, then one overflow bin):
-    percentiles of runs of any length at a fixed memory and ~0.2 us per sample."""
+    percentiles of runs of any length at a fixed memory.
+
+    The bins live in arrays, which :class:`SyncTiming` hands in as rows of its own so that
+    one compiled call bins a block of SYNCs into all its histograms."""
 
     FINE_US, FINE_BINS = 0.25, 8000
     COARSE_US, COARSE_BINS = 25.0, 7920
 
-    def __init__(self) -> None:
-        self.fine = [0] * self.FINE_BINS
-        self.coarse = [0] * self.COARSE_BINS
-        self.overflow = 0
-        self.count = 0
-        self.max_us = 0.0
-        self.sum_us = 0.0
+    def __init__(self, fine: np.ndarray | None = None, coarse: np.ndarray | None = None,
+                 stats: np.ndarray | None = None) -> None:
+        self.fine = np.zeros(self.FINE_BINS, np.int64) if fine is None else fine
+        self.coarse = np.zeros(self.COARSE_BINS, np.int64) if coarse is None else coarse
+        #: count, overflow, sum [us], max [us]
+        self.stats = np.zeros(4) if stats is None else stats
+
+    @property
+    def count(self) -> int:
+        return int(self.stats[0])
+
+    @property
+    def overflow(self) -> int:
+        return int(self.stats[1])
+
+    @property
+    def sum_us(self) -> float:
+        return float(self.stats[2])
+
+    @property
+    def max_us(self) -> float:
+        return float(self.stats[3])
 
     def add(self, seconds: float) -> None:
-        us = seconds * 1e6
-        if us < 2000.0:
-            self.fine[int(us * 4.0) if us > 0.0 else 0] += 1
-        elif us < 200000.0:
-            self.coarse[int((us - 2000.0) * 0.04)] += 1
-        else:
-            self.overflow += 1
-        self.count += 1
-        self.sum_us += us
-        if us > self.max_us:
-            self.max_us = us
+        _bin(self.fine, self.coarse, self.stats, seconds * 1e6)
 
     def percentile(self, p: float) -> float:
         """Upper edge of the bin holding the p-th percentile [us] (0 without samples)."""
-        if not self.count:
+        count = self.count
+        if not count:
             return 0.0
-        rank = max(1, math.ceil(p / 100.0 * self.count))
-        seen = 0
-        for i, n in enumerate(self.fine):
-            seen += n
-            if seen >= rank:
-                return min((i + 1) * self.FINE_US, self.max_us)
-        for i, n in enumerate(self.coarse):
-            seen += n
-            if seen >= rank:
-                return min(2000.0 + (i + 1) * self.COARSE_US, self.max_us)
+        rank = max(1, math.ceil(p / 100.0 * count))
+        seen = np.cumsum(self.fine)
+        if seen[-1] >= rank:
+            return min((int(np.searchsorted(seen, rank)) + 1) * self.FINE_US, self.max_us)
+        seen = seen[-1] + np.cumsum(self.coarse)
+        if seen[-1] >= rank:
+            return min(2000.0 + (int(np.searchsorted(seen, rank)) + 1) * self.COARSE_US, self.max_us)
         return self.max_us
 
     def summary(self) -> dict:
-        out = {"n": self.count, "mean": self.sum_us / self.count if self.count else 0.0}
+        count = self.count
+        out = {"n": count, "mean": self.sum_us / count if count else 0.0}
         for name, p in (("p50", 50), ("p90", 90), ("p99", 99), ("p99_9", 99.9)):
             out[name] = self.percentile(p)
         out["max"] = self.max_us
@@ -182,33 +230,53 @@ class EmulatorReport:
 
 class SyncTiming:
     """The histograms of the SYNC path (:attr:`EmulatorReport.timing`), noted once per SYNC after
-    its frames are out."""
+    its frames are out.
+
+    :meth:`note` only stores the SYNC's four times in a preallocated block; a full block (and
+    :meth:`summary`) is binned by one compiled call (:func:`_bin_syncs`), so a SYNC pays four
+    stores for its statistics rather than six histogram updates in Python, and no SYNC waits
+    long for the binning (a block is a few microseconds of it)."""
 
     NAMES = ("sync_interval", "feedback", "processing", "bookkeeping", "plant", "own")
+    #: SYNCs per block
+    BLOCK = 256
 
     def __init__(self) -> None:
-        self.sync_interval = LatencyHistogram()
-        self.feedback = LatencyHistogram()
-        self.processing = LatencyHistogram()
-        self.bookkeeping = LatencyHistogram()
-        self.plant = LatencyHistogram()
-        self.own = LatencyHistogram()
-        self._last_arrival: float | None = None
+        k = len(self.NAMES)
+        self._fine = np.zeros((k, LatencyHistogram.FINE_BINS), np.int64)
+        self._coarse = np.zeros((k, LatencyHistogram.COARSE_BINS), np.int64)
+        self._stats = np.zeros((k, 4))
+        for i, name in enumerate(self.NAMES):
+            setattr(self, name, LatencyHistogram(self._fine[i], self._coarse[i], self._stats[i]))
+        self._last_arrival = math.nan
+        #: (arrival, fed, done, plant_s) of the SYNCs not binned yet, one after the other
+        self._block = array("d", bytes(8 * 4 * self.BLOCK))
+        self._rows = np.frombuffer(self._block, np.float64).reshape(self.BLOCK, 4)
+        self._used = 0  # floats of the block in use
+        self._bin()  # compiled (or loaded from the cache) now, not at the first full block
 
     def note(self, arrival: float, fed: float, done: float, plant_s: float) -> None:
         """A SYNC that arrived at ``arrival``, its feedback handed to the bus at ``fed``, all
         its work done at ``done``, ``plant_s`` of it in the plant."""
-        last = self._last_arrival
-        if last is not None:
-            self.sync_interval.add(arrival - last)
-        self._last_arrival = arrival
-        self.feedback.add(fed - arrival)
-        self.processing.add(done - arrival)
-        self.bookkeeping.add(done - fed)
-        self.plant.add(plant_s)
-        self.own.add(done - arrival - plant_s)
+        block = self._block
+        i = self._used
+        block[i] = arrival
+        block[i + 1] = fed
+        block[i + 2] = done
+        block[i + 3] = plant_s
+        i += 4
+        self._used = i
+        if i == 4 * self.BLOCK:
+            self._bin()
+
+    def _bin(self) -> None:
+        """Bin the SYNCs noted since the last time."""
+        self._last_arrival = _bin_syncs(self._rows, self._used // 4, self._last_arrival,
+                                        self._fine, self._coarse, self._stats)
+        self._used = 0
 
     def summary(self) -> dict:
+        self._bin()
         return {name: getattr(self, name).summary() for name in self.NAMES}
 
 
