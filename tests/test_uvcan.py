@@ -483,6 +483,26 @@ def test_recv_raw_many_takes_what_is_ready_in_order_up_to_its_limit(uvcan_channe
         assert select.select([fd], [], [], 0)[0] == []
 
 
+def test_frames_past_a_takes_limit_keep_their_order_length_and_count(uvcan_channel):
+    """What one read brought beyond a take's limit waits for the next receive of any kind, as
+    received: a remote frame keeps its DLC, and no sequence gap is counted."""
+    with open_bus(uvcan_channel) as a, open_bus(uvcan_channel) as b:
+        a.send_many([can.Message(arbitration_id=0x181 + i, is_extended_id=False, data=[i]) for i in range(2)]
+                    + [can.Message(arbitration_id=0x281, is_extended_id=False, is_remote_frame=True, dlc=3),
+                       can.Message(arbitration_id=0x381, is_extended_id=False, data=[7, 8])])
+        got = []
+        while not got:
+            got = b.recv_raw_many(timeout=2.0, limit=1)
+        assert got == [(0x181, 0, bytearray([0]))]
+        assert b.recv_raw_many(limit=1) == [(0x182, 0, bytearray([1]))]
+        remote = b.recv(timeout=2.0)
+        assert remote.arbitration_id == 0x281 and remote.is_remote_frame and remote.dlc == 3
+        assert b.recv_raw(timeout=2.0) == (0x381, 0, bytearray([7, 8]))
+        a.send(can.Message(arbitration_id=0x481, is_extended_id=False))
+        assert b.recv_raw_many(timeout=2.0) == [(0x481, 0, bytearray())]
+        assert b.stats.rx_frames == 5 and b.stats.rx_dropped == 0
+
+
 def test_fileno_is_readable_exactly_while_frames_wait(uvcan_channel):
     with open_bus(uvcan_channel) as a, open_bus(uvcan_channel) as b:
         fd = b.fileno()

@@ -53,7 +53,9 @@ HELLO_MAPPED = b"M"
 _RING_RECHECK_S = 0.01
 #: A receive that finds its shared queues empty asks the kernel about its sockets (joins,
 #: ends, hellos) at most this often [s], while every connection is a queue: that question is
-#: a system call, and the queues are read on every call.
+#: a system call, and the queues are read on every call. Not much less often: that call is
+#: also where a thread polling in a loop gives the interpreter lock to the process's other
+#: threads (a master and an emulator in one process starve each other at 200 us).
 _SOCKET_CHECK_S = 20e-6
 
 
@@ -154,12 +156,20 @@ class Receiver:
     def take(self, timeout: Optional[float], limit: int):
         """Up to ``limit`` frames, oldest first, as ``(arbitration_id, flags, data)``: those
         already read, else what one wait of up to ``timeout`` finds ready (every ready
-        connection read in one call each); an empty tuple after ``timeout``."""
+        connection read in one call each); an empty sequence after ``timeout``."""
         pending = self._pending
+        direct = not pending and self._mapped and limit > 0 and not self._fd_watched
+        if direct:
+            # the cyclic path: the frames of the shared queues parsed straight into the
+            # result, no software queue, no time stamp (this form carries none)
+            out = self._take_mapped(limit)
+            if out or (timeout is not None and timeout <= 0.0 and not self._sockets_due()):
+                return out
         if not pending:
-            self._fill(timeout)
+            self._fill(timeout, queues=not direct)
             if not pending:
-                return ()
+                # the wait ended: a queue has frames (taken as above), or the timeout passed
+                return self._take_mapped(limit) if direct and self._mapped else ()
         if len(pending) <= limit:
             out = [(f[0], f[1], f[3]) for f in pending]
             pending.clear()
@@ -173,19 +183,21 @@ class Receiver:
             self._sync_wake(pending)
         return out
 
-    def _fill(self, timeout: Optional[float]) -> None:
-        """Wait up to ``timeout`` for ready connections and read what they hold."""
+    def _fill(self, timeout: Optional[float], queues: bool = True) -> None:
+        """Wait up to ``timeout`` for ready connections and read what they hold; with
+        ``queues`` False the shared queues are only waited for, not read (the caller takes
+        them, and has just found them empty)."""
         # Tells close() from another thread that this thread is using the sockets.
         self.receiving = True
         try:
             if self.closed:
                 raise UVCanClosedError(f"recv on {self.label} after shutdown()")
-            self._fill_now(timeout)
+            self._fill_now(timeout, queues)
         finally:
             self.receiving = False
 
-    def _fill_now(self, timeout: Optional[float]) -> None:
-        if self._mapped:
+    def _fill_now(self, timeout: Optional[float], queues: bool = True) -> None:
+        if self._mapped and queues:
             if self._read_mapped():
                 return
             if timeout is not None and timeout <= 0.0 and not self._sockets_due():
@@ -198,7 +210,7 @@ class Receiver:
             raise
         if events:
             self._handle(events)
-        if self._mapped:
+        if self._mapped and queues:
             self._read_mapped()
 
     def _handle(self, events: list) -> None:
@@ -267,6 +279,33 @@ class Receiver:
         if rest:
             self._rxbuf[:rest] = data[1:]
             self._parse(incoming, self._rxbuf, rest, time.time())
+
+    def _take_mapped(self, limit: int) -> list:
+        """Up to ``limit`` of the frames the shared queues hold, as :meth:`take` returns them;
+        the rest of a read that brought more wait in the software queue."""
+        self.receiving = True
+        try:
+            if self.closed:
+                raise UVCanClosedError(f"recv on {self.label} after shutdown()")
+            out: list = []
+            for incoming in self._mapped:
+                ring = incoming.ring
+                if ring.ready():
+                    rxbuf = self._rxbuf
+                    try:
+                        while True:
+                            n = ring.read_into(rxbuf)
+                            if n:
+                                self._parse_raw(incoming, rxbuf, n, out, limit)
+                            if n < _RX_CHUNK or incoming.ring is None or len(out) >= limit:
+                                break  # the queue held less than a chunk (nothing more waited), or enough
+                    except RingError:
+                        self._close_incoming(incoming.sock.fileno())
+                    if len(out) >= limit:
+                        break
+            return out
+        finally:
+            self.receiving = False
 
     def _read_mapped(self) -> bool:
         """Take what every shared queue holds; whether any frame was queued."""
@@ -366,20 +405,17 @@ class Receiver:
     def _parse(self, incoming: _Incoming, buf, n: int, stamp: float) -> None:
         """Queue the whole frames in ``buf[:n]``; keep an incomplete last one for later."""
         if incoming.partial:
-            buf = bytearray(incoming.partial) + buf[:n]
-            n = len(buf)
-            incoming.partial = b""
+            buf, n = self._joined(incoming, buf, n)
         pending = self._pending
         before = len(pending)
         append = pending.append
         is_rx = incoming.is_rx
-        previous = last = incoming.last_seq
+        last = incoming.last_seq
         off = 0
         while n - off >= _HEADER_SIZE:
             seq, arbitration_id, flags, length = _HEADER_UNPACK(buf, off)
             if length > _FD_MAX_LEN:
-                # Not a uvcan frame stream (corruption, or a foreign writer): cut it off.
-                self._close_incoming(incoming.sock.fileno())
+                self._cut_off(incoming)
                 return
             start = off + _HEADER_SIZE
             end = start if flags & _FLAG_REMOTE else start + length
@@ -388,10 +424,56 @@ class Receiver:
             last = seq
             append((arbitration_id, flags, length, buf[start:end], is_rx, stamp))
             off = end
+        self._parsed(incoming, buf, off, n, len(pending) - before, last)
+
+    def _parse_raw(self, incoming: _Incoming, buf, n: int, out: list, limit: int) -> None:
+        """:meth:`_parse` into ``out``, each frame as ``(arbitration_id, flags, data)``, until
+        ``out`` holds ``limit`` frames; the frames after those go to the software queue."""
+        if incoming.partial:
+            buf, n = self._joined(incoming, buf, n)
+        before = len(out)
+        room = limit - before
+        append = out.append
+        last = incoming.last_seq
+        off = 0
+        while n - off >= _HEADER_SIZE:
+            seq, arbitration_id, flags, length = _HEADER_UNPACK(buf, off)
+            if length > _FD_MAX_LEN:
+                self._cut_off(incoming)
+                return
+            start = off + _HEADER_SIZE
+            end = start if flags & _FLAG_REMOTE else start + length
+            if end > n:
+                break
+            last = seq
+            append((arbitration_id, flags, buf[start:end]))
+            off = end
+            room -= 1
+            if not room and off < n:
+                # enough for this take: the rest of the read as any read's
+                self._parsed(incoming, buf, off, off, len(out) - before, last)
+                self._parse(incoming, buf[off:n], n - off, time.time())
+                return
+        self._parsed(incoming, buf, off, n, len(out) - before, last)
+
+    @staticmethod
+    def _joined(incoming: _Incoming, buf, n: int):
+        """``buf[:n]`` after what was left of the connection's last read."""
+        joined = bytearray(incoming.partial) + buf[:n]
+        incoming.partial = b""
+        return joined, len(joined)
+
+    def _cut_off(self, incoming: _Incoming) -> None:
+        """Not a uvcan frame stream (corruption, or a foreign writer): close the connection."""
+        self._close_incoming(incoming.sock.fileno())
+
+    def _parsed(self, incoming: _Incoming, buf, off: int, n: int, frames: int, last: int) -> None:
+        """After a parse of ``buf[:n]`` that took ``frames`` frames up to ``off``, the last of
+        sequence number ``last``: keep the incomplete rest, count the frames and the gaps."""
         if off < n:
             incoming.partial = bytes(buf[off:n])
-        frames = len(pending) - before
-        if is_rx and frames:
+        if incoming.is_rx and frames:
+            previous = incoming.last_seq
             incoming.last_seq = last
             if previous >= 0:
                 # the frames lost before and between these: the gaps of a sender's sequence
