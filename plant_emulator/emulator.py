@@ -272,6 +272,7 @@ class Emulator:
         send_ahead = self.sync.send_ahead
         dispatch = self.router.dispatch
         route = self.router.route  # changed in place by the router
+        sync_rpdos = self.router.sync_rpdo_ids  # so is this
         rx_plain = self.hooks.rx_plain
         tx = self.transmitter
         on_sync = self._on_sync
@@ -298,9 +299,8 @@ class Emulator:
                     if (target is not None and target[0] == R_SYNC and not data and not flags & NOT_CANOPEN
                             and flags & FD_BITS == tx.pdo_flags):
                         for i in range(last):
-                            cob_id, flags, data = frames[i]
-                            before = route.get(cob_id)
-                            if before is None or before[0] != R_RPDO or flags & NOT_CANOPEN or before[2].transmission_type > 240:
+                            f = frames[i]
+                            if f[0] not in sync_rpdos or f[1] & NOT_CANOPEN:
                                 break
                         else:
                             send_ahead(target[1])

@@ -48,6 +48,9 @@ class Router:
         self._on_nmt = on_nmt
         #: identifier -> destination; changed in place, so a loop may hold it
         self.route: dict[int, tuple] = {}
+        #: the identifiers of synchronous RPDOs (transmission type 0..240: they only latch a
+        #: command for the next SYNC); changed in place, as :attr:`route`
+        self.sync_rpdo_ids: set[int] = set()
         self._sync_ids: dict[int, list[int]] = {}
         self._key: tuple[int, ...] = ()
 
@@ -69,6 +72,8 @@ class Router:
         self._sync_ids = sync_ids
         self.route.clear()
         self.route.update(route)
+        self.sync_rpdo_ids.clear()
+        self.sync_rpdo_ids.update(cob_id for cob_id, r in route.items() if r[0] == R_RPDO and r[2].transmission_type <= 240)
 
     def dispatch(self, cob_id: int, flags: int, data, now: float) -> None:
         """Route one received frame, counted in the report."""
