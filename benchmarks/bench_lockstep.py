@@ -43,7 +43,7 @@ def _cpus():
 
 def _py_spy(pid: int, out: str) -> subprocess.Popen:
     """py-spy sampling ``pid`` into ``out`` (collapsed stacks) until it is sent SIGINT."""
-    return subprocess.Popen(["py-spy", "record", "--pid", str(pid), "--rate", "1000", "--format", "raw", "-o", out],
+    return subprocess.Popen(["py-spy", "record", "--nonblocking", "--pid", str(pid), "--rate", "1000", "--format", "raw", "-o", out],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
