@@ -9,8 +9,12 @@
 Each run is ``edcal emulate --lockstep`` in a child process and ``edcal.bus_run.run_over_bus``
 in this one, over uvcan, pinned to two CPUs as ``edcal bench`` pins them (the emulator on the
 second to last, the controller on the last). Reported per run: the real-time factor (simulated
-seconds of the tracking phase per wall second), wall time per cycle [us], the load average at
-its start; then the median. Numbers are printed, never asserted.
+seconds of the tracking phase per wall second), wall time per cycle [us], the cycle period's
+percentiles as the emulator saw it (between SYNC arrivals, the whole run), the load average at
+its start, the stall floor (a busy loop's time lost to gaps over 10 us) just before it, and a
+reference workload's time (a fixed pure-Python loop, timed just before the run: this machine's
+speed for this kind of code at that moment, which on a shared host moves by tens of per cent
+within minutes); then the medians. Numbers are printed, never asserted.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from edcal.bus_run import BusConnection, RealtimeHost, run_over_bus  # noqa: E402
 from edcal.children import Child, edcal_argv  # noqa: E402
 from edcal.runs import RunRequest  # noqa: E402
+from host.stall_probe import busy_loop_floor  # noqa: E402
 from rt_controller.lifecycle import LifecycleOptions  # noqa: E402
 
 
@@ -53,6 +58,18 @@ def _stop_spy(spy: subprocess.Popen | None) -> None:
         spy.wait(60)
 
 
+def reference_workload_ms() -> float:
+    """The time of a fixed pure-Python loop (the shortest of three) [ms]."""
+    best = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        s = 0
+        for i in range(300_000):
+            s += i * i
+        best = min(best, time.perf_counter() - t)
+    return best * 1e3
+
+
 def one_run(controller: str, duration: float, work: Path, tag: str, emulator_wrap: list[str],
             profile_controller: str | None, spy_prefix: str | None = None) -> dict:
     emu_cpu, ctl_cpu = _cpus()
@@ -64,6 +81,8 @@ def one_run(controller: str, duration: float, work: Path, tag: str, emulator_wra
     emu = Child("emulator", emulator_wrap + argv, stdout=open(work / f"emu-{channel}.log", "w"),
                 stderr=open(work / f"emu-{channel}.err", "w"))
     load = os.getloadavg()[0]
+    floor = busy_loop_floor(1.0)
+    reference_ms = reference_workload_ms()
     profiler = cProfile.Profile() if profile_controller else None
     spies = []
     try:
@@ -81,9 +100,12 @@ def one_run(controller: str, duration: float, work: Path, tag: str, emulator_wra
             _stop_spy(spy)
         emu.stop(grace_s=30.0 if emulator_wrap else 5.0)
     factor = (ls["cycles"] / ls["rate_hz"]) / ls["wall_s"] if ls["wall_s"] > 0 else 0.0
+    report = work / f"emu-{channel}.json"
+    period = json.loads(report.read_text())["timing"]["sync_interval"] if report.exists() else None
     return {"realtime_factor": factor, "us_per_cycle": ls["wall_s"] / max(ls["cycles"], 1) * 1e6,
             "cycles": ls["cycles"], "wall_s": ls["wall_s"], "stop_reason": ls["stop_reason"],
-            "rmse_xy_m": ls.get("rmse_xy_m"), "load_1min": load}
+            "rmse_xy_m": ls.get("rmse_xy_m"), "load_1min": load, "cycle_period_us": period,
+            "stall_floor": floor, "reference_workload_ms": reference_ms}
 
 
 def main() -> int:
@@ -104,16 +126,23 @@ def main() -> int:
         runs.append(one_run(args.controller, args.duration, work, str(r), wrap, args.profile_controller, args.py_spy))
         if not args.json:
             x = runs[-1]
-            print(f"run {r + 1}: {x['realtime_factor']:.3f} x real time, {x['us_per_cycle']:.1f} us per cycle "
-                  f"({x['cycles']} cycles, {x['stop_reason']}, load {x['load_1min']:.2f})", flush=True)
+            p = x["cycle_period_us"]
+            period = f"; period p50 {p['p50']:.1f}, p90 {p['p90']:.1f}, p99 {p['p99']:.1f} us" if p else ""
+            print(f"run {r + 1}: {x['realtime_factor']:.3f} x real time, {x['us_per_cycle']:.1f} us per cycle{period} "
+                  f"({x['cycles']} cycles, {x['stop_reason']}; load {x['load_1min']:.2f}, floor "
+                  f"{100 * x['stall_floor']['lost_fraction_gaps_over_10us']:.2f} %, reference workload "
+                  f"{x['reference_workload_ms']:.1f} ms)", flush=True)
     factors = [x["realtime_factor"] for x in runs]
     out = {"runs": runs, "median_realtime_factor": statistics.median(factors),
-           "median_us_per_cycle": statistics.median(x["us_per_cycle"] for x in runs), "time": time.time()}
+           "median_us_per_cycle": statistics.median(x["us_per_cycle"] for x in runs),
+           "median_reference_workload_ms": statistics.median(x["reference_workload_ms"] for x in runs),
+           "time": time.time()}
     if args.json:
         json.dump(out, sys.stdout, indent=1)
         print()
     else:
-        print(f"median: {out['median_realtime_factor']:.3f} x real time, {out['median_us_per_cycle']:.1f} us per cycle")
+        print(f"median: {out['median_realtime_factor']:.3f} x real time, {out['median_us_per_cycle']:.1f} us per cycle "
+              f"(reference workload {out['median_reference_workload_ms']:.1f} ms)")
     return 0
 
 
