@@ -296,7 +296,7 @@ class Receiver:
                         while True:
                             n = ring.read_into(rxbuf)
                             if n:
-                                self._parse_raw(incoming, rxbuf, n, out, limit)
+                                self._parse(incoming, rxbuf, n, None, out, limit)
                             if n < _RX_CHUNK or incoming.ring is None or len(out) >= limit:
                                 break  # the queue held less than a chunk (nothing more waited), or enough
                     except RingError:
@@ -402,51 +402,37 @@ class Receiver:
                     if incoming.ring is not None:
                         incoming.ring.set_sleeping(False)
 
-    def _parse(self, incoming: _Incoming, buf, n: int, stamp: float) -> None:
-        """Queue the whole frames in ``buf[:n]``; keep an incomplete last one for later."""
+    def _parse(self, incoming: _Incoming, buf, n: int, stamp: float | None, out: list | None = None,
+               limit: int = 0) -> None:
+        """Queue the whole frames in ``buf[:n]``; keep an incomplete last one for later. With
+        ``out`` (and no ``stamp``), into that list as ``(arbitration_id, flags, data)`` until it
+        holds ``limit`` frames, the frames after those into the software queue."""
         if incoming.partial:
             buf, n = self._joined(incoming, buf, n)
-        pending = self._pending
-        before = len(pending)
-        append = pending.append
+        raw = out is not None
+        if not raw:
+            out = self._pending
+        before = len(out)
+        room = limit - before if raw else -1  # -1: never full
+        append = out.append
         is_rx = incoming.is_rx
         last = incoming.last_seq
         off = 0
         while n - off >= _HEADER_SIZE:
             seq, arbitration_id, flags, length = _HEADER_UNPACK(buf, off)
             if length > _FD_MAX_LEN:
-                self._cut_off(incoming)
+                # Not a uvcan frame stream (corruption, or a foreign writer): cut it off.
+                self._close_incoming(incoming.sock.fileno())
                 return
             start = off + _HEADER_SIZE
             end = start if flags & _FLAG_REMOTE else start + length
             if end > n:
                 break
             last = seq
-            append((arbitration_id, flags, length, buf[start:end], is_rx, stamp))
-            off = end
-        self._parsed(incoming, buf, off, n, len(pending) - before, last)
-
-    def _parse_raw(self, incoming: _Incoming, buf, n: int, out: list, limit: int) -> None:
-        """:meth:`_parse` into ``out``, each frame as ``(arbitration_id, flags, data)``, until
-        ``out`` holds ``limit`` frames; the frames after those go to the software queue."""
-        if incoming.partial:
-            buf, n = self._joined(incoming, buf, n)
-        before = len(out)
-        room = limit - before
-        append = out.append
-        last = incoming.last_seq
-        off = 0
-        while n - off >= _HEADER_SIZE:
-            seq, arbitration_id, flags, length = _HEADER_UNPACK(buf, off)
-            if length > _FD_MAX_LEN:
-                self._cut_off(incoming)
-                return
-            start = off + _HEADER_SIZE
-            end = start if flags & _FLAG_REMOTE else start + length
-            if end > n:
-                break
-            last = seq
-            append((arbitration_id, flags, buf[start:end]))
+            if raw:
+                append((arbitration_id, flags, buf[start:end]))
+            else:
+                append((arbitration_id, flags, length, buf[start:end], is_rx, stamp))
             off = end
             room -= 1
             if not room and off < n:
@@ -462,10 +448,6 @@ class Receiver:
         joined = bytearray(incoming.partial) + buf[:n]
         incoming.partial = b""
         return joined, len(joined)
-
-    def _cut_off(self, incoming: _Incoming) -> None:
-        """Not a uvcan frame stream (corruption, or a foreign writer): close the connection."""
-        self._close_incoming(incoming.sock.fileno())
 
     def _parsed(self, incoming: _Incoming, buf, off: int, n: int, frames: int, last: int) -> None:
         """After a parse of ``buf[:n]`` that took ``frames`` frames up to ``off``, the last of
