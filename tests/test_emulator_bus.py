@@ -258,6 +258,19 @@ def test_nmt_routing_and_unknown_frames_are_counted(wire):
     json.dumps(d)  # the end report is JSON-ready
 
 
+def test_the_synchronous_rpdo_identifiers_follow_the_transmission_type(wire):
+    """The lock-step loop sends a SYNC's feedback ahead only when every frame before the SYNC
+    is a synchronous RPDO (Router.sync_rpdo_ids): an RPDO made event-driven leaves that set."""
+    emu = Emulator(wire.emu_bus, RecordingPlant())
+    emu.start()
+    wire.drain(emu)
+    assert emu.router.sync_rpdo_ids == {0x201, 0x202, 0x203, 0x204}
+    _sdo_write(wire, emu, 2, 0x1400, 2, bytes([255]))  # RPDO1 of node 2: event-driven
+    assert emu.router.sync_rpdo_ids == {0x201, 0x203, 0x204}
+    _sdo_write(wire, emu, 2, 0x1400, 2, bytes([1]))
+    assert emu.router.sync_rpdo_ids == {0x201, 0x202, 0x203, 0x204}
+
+
 def test_cycle_period_mismatch_is_reported(wire):
     emu = Emulator(wire.emu_bus, RecordingPlant())
     emu.start()
