@@ -289,18 +289,8 @@ class Receiver:
                 raise UVCanClosedError(f"recv on {self.label} after shutdown()")
             out: list = []
             for incoming in self._mapped:
-                ring = incoming.ring
-                if ring.ready():
-                    rxbuf = self._rxbuf
-                    try:
-                        while True:
-                            n = ring.read_into(rxbuf)
-                            if n:
-                                self._parse(incoming, rxbuf, n, None, out, limit)
-                            if n < _RX_CHUNK or incoming.ring is None or len(out) >= limit:
-                                break  # the queue held less than a chunk (nothing more waited), or enough
-                    except RingError:
-                        self._close_incoming(incoming.sock.fileno())
+                if incoming.ring.ready():
+                    self._read_ring(incoming, None, out, limit)
                     if len(out) >= limit:
                         break
             return out
@@ -318,17 +308,20 @@ class Receiver:
                 self._read_ring(incoming, stamp)
         return len(self._pending) > before
 
-    def _read_ring(self, incoming: _Incoming, stamp: float) -> None:
+    def _read_ring(self, incoming: _Incoming, stamp: float | None, out: list | None = None, limit: int = 0) -> None:
+        """Take what ``incoming``'s queue holds into the software queue; with ``out``, into that
+        list up to ``limit`` frames (see :meth:`_parse`)."""
         ring = incoming.ring
         rxbuf = self._rxbuf
         try:
             while True:
                 n = ring.read_into(rxbuf)
-                if not n:
+                if n:
+                    self._parse(incoming, rxbuf, n, stamp, out, limit)
+                if n < _RX_CHUNK or incoming.ring is None or (out is not None and len(out) >= limit):
+                    # less than a chunk: nothing more waited; or the stream was cut off as
+                    # corrupt; or the take has its frames
                     return
-                self._parse(incoming, rxbuf, n, stamp)
-                if incoming.ring is None:
-                    return  # the stream was cut off as corrupt
         except RingError:
             self._close_incoming(incoming.sock.fileno())
 
